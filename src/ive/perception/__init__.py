@@ -1,0 +1,1 @@
+"""ive.perception"""

@@ -1,0 +1,28 @@
+"""Scene graphs, their text format, edit distance and the exploration memory.
+
+Pure Python and NumPy: nothing here knows about simulators, robots or models.
+"""
+
+from .distance import edit_distance
+from .graph import (
+    DEFAULT_RELATIONS,
+    NEAR,
+    STACKED_ON,
+    Relation,
+    RelationVocabulary,
+    SceneGraph,
+    SceneGraphError,
+    SceneGraphParseError,
+)
+
+__all__ = [
+    "DEFAULT_RELATIONS",
+    "NEAR",
+    "STACKED_ON",
+    "Relation",
+    "RelationVocabulary",
+    "SceneGraph",
+    "SceneGraphError",
+    "SceneGraphParseError",
+    "edit_distance",
+]

@@ -1,0 +1,214 @@
+"""The interface between the agent and a world: what a robot observes and the one action it takes.
+
+The simulator implements `Robot`; a real arm would too. Nothing here knows about PyBullet, models
+or agents: these are plain data types and a protocol, so the agent and the action tools can drive
+either without change.
+
+A real UR5e would implement `Robot` with an eye-to-hand RGB-D camera (one `CameraView` per
+camera, depth in metres, masks from a segmenter such as LangSAM, intrinsics from calibration) and
+`pick_place` through `ur_rtde`: `moveL` to a clearance height above the pick point, `moveUntilContact`
+down, switch the suction (or close the gripper), lift, `moveL` over the place point, descend until
+contact and release, then report what it saw in a `PickPlaceResult`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+BACKGROUND_ID = -1
+"""Segmentation value of pixels that show no object (table, floor, robot)."""
+
+
+GRID_ROWS = "ABCDE"
+GRID_COLUMNS = 10
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The tabletop region the robot may act in (workspace frame, metres; VimaBench's bounds).
+
+    The region grid of the paper's Region-Based Placement tool covers it: rows ``A``..``E`` along x
+    (``A`` nearest the robot, from `x_min`), columns ``1``..``10`` along y (from `y_min`), so with
+    the default bounds each cell is 0.1 m square.
+    """
+
+    x_min: float = 0.25
+    x_max: float = 0.75
+    y_min: float = -0.5
+    y_max: float = 0.5
+    table_z: float = 0.0
+
+    @property
+    def cell_size(self) -> tuple[float, float]:
+        return ((self.x_max - self.x_min) / len(GRID_ROWS), (self.y_max - self.y_min) / GRID_COLUMNS)
+
+    def contains(self, x: float, y: float) -> bool:
+        return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
+
+    def cell_bounds(self, cell: str) -> tuple[float, float, float, float]:
+        """(x_lo, x_hi, y_lo, y_hi) of a grid cell such as ``"B8"``; ValueError if not a cell."""
+        row, column = _parse_cell(cell)
+        dx, dy = self.cell_size
+        x_lo = self.x_min + row * dx
+        y_lo = self.y_min + column * dy
+        return (x_lo, x_lo + dx, y_lo, y_lo + dy)
+
+    def cell_center(self, cell: str) -> tuple[float, float]:
+        x_lo, x_hi, y_lo, y_hi = self.cell_bounds(cell)
+        return ((x_lo + x_hi) / 2, (y_lo + y_hi) / 2)
+
+    def cell_at(self, x: float, y: float) -> str | None:
+        """The grid cell containing (x, y), or None outside the workspace."""
+        if not self.contains(x, y):
+            return None
+        dx, dy = self.cell_size
+        row = min(int((x - self.x_min) / dx), len(GRID_ROWS) - 1)
+        column = min(int((y - self.y_min) / dy), GRID_COLUMNS - 1)
+        return f"{GRID_ROWS[row]}{column + 1}"
+
+    @staticmethod
+    def cells() -> tuple[str, ...]:
+        return tuple(f"{r}{c}" for r in GRID_ROWS for c in range(1, GRID_COLUMNS + 1))
+
+
+def _parse_cell(cell: str) -> tuple[int, int]:
+    text = cell.strip().upper()
+    if len(text) < 2 or text[0] not in GRID_ROWS or not text[1:].isdigit():
+        raise ValueError(f"expected a grid cell A1..E10, got {cell!r}")
+    column = int(text[1:])
+    if not 1 <= column <= GRID_COLUMNS:
+        raise ValueError(f"expected a grid cell A1..E10, got {cell!r}")
+    return GRID_ROWS.index(text[0]), column - 1
+
+
+DEFAULT_WORKSPACE = Workspace()
+
+
+@dataclass(frozen=True, eq=False)
+class CameraView:
+    """One camera's images and the camera model that maps its pixels to the workspace frame.
+
+    Attributes:
+        name: ``"top"`` or ``"front"`` in the simulator.
+        rgb: (H, W, 3) uint8.
+        depth: (H, W) float32, metric z-depth along the optical axis (metres).
+        segmentation: (H, W) int32 object ids (`BACKGROUND_ID` where no object is seen).
+        intrinsics: 3x3 pinhole matrix K (OpenCV convention: x right, y down, z forward).
+        world_from_camera: 4x4 pose of the camera in the workspace (robot base) frame.
+    """
+
+    name: str
+    rgb: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray
+    intrinsics: np.ndarray
+    world_from_camera: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth.shape[0], self.depth.shape[1]
+
+    def pixels_to_world(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Back-project pixels (with their depth) to (N, 3) points in the workspace frame."""
+        rows = np.asarray(rows)
+        cols = np.asarray(cols)
+        z = self.depth[rows, cols].astype(np.float64)
+        fx, fy = self.intrinsics[0, 0], self.intrinsics[1, 1]
+        cx, cy = self.intrinsics[0, 2], self.intrinsics[1, 2]
+        # Pixel centres are at integer + 0.5 in the OpenCV convention used by `intrinsics`.
+        x = (cols + 0.5 - cx) * z / fx
+        y = (rows + 0.5 - cy) * z / fy
+        camera_points = np.stack([x, y, z, np.ones_like(z)], axis=-1)
+        return (camera_points @ self.world_from_camera.T)[..., :3]
+
+    def world_to_pixels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project (N, 3) workspace points to (rows, cols) float pixel coordinates."""
+        points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+        homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1)
+        camera_points = homogeneous @ np.linalg.inv(self.world_from_camera).T
+        uvw = camera_points[:, :3] @ self.intrinsics.T
+        cols = uvw[:, 0] / uvw[:, 2] - 0.5
+        rows = uvw[:, 1] / uvw[:, 2] - 0.5
+        return rows, cols
+
+    def mask(self, object_id: int) -> np.ndarray:
+        """Boolean mask of the pixels that show `object_id`."""
+        return self.segmentation == object_id
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What the robot sees at one moment: camera views and the names of the objects in them.
+
+    `objects` maps each object's name to its id in the segmentation images. This is what a real
+    perception stack provides too (a detector/segmenter gives named masks); it is not ground truth
+    about poses.
+    """
+
+    views: Mapping[str, CameraView]
+    objects: Mapping[str, int]
+
+    def view(self, name: str) -> CameraView:
+        try:
+            return self.views[name]
+        except KeyError:
+            raise KeyError(f"no camera view {name!r}; have {sorted(self.views)}") from None
+
+    @property
+    def top(self) -> CameraView:
+        return self.view("top")
+
+    @property
+    def front(self) -> CameraView:
+        return self.view("front")
+
+
+@dataclass(frozen=True)
+class PickPlaceResult:
+    """What one pick-place primitive did, as the robot can report it.
+
+    Attributes:
+        picked: name of the object the suction held, or None if nothing was picked.
+        pick_xy, place_xy: the commanded points (m, workspace frame).
+        rest_position: where the picked object came to rest (m), or None.
+        left_workspace: objects that ended outside the workspace (fell off the table).
+        toppled: objects whose orientation changed by more than the toppling threshold.
+        moved: objects other than the picked one that were displaced (knocked over, dragged).
+    """
+
+    picked: str | None
+    pick_xy: tuple[float, float]
+    place_xy: tuple[float, float]
+    rest_position: tuple[float, float, float] | None = None
+    left_workspace: tuple[str, ...] = ()
+    toppled: tuple[str, ...] = ()
+    moved: tuple[str, ...] = field(default=())
+
+    @property
+    def picked_something(self) -> bool:
+        return self.picked is not None
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """A world the agent can act in: observe it, and pick something up and put it down.
+
+    - ``objects``: names of the objects in the scene (what the task tells the agent exists).
+    - ``observe()``: current camera views; cheap enough to call after every action.
+    - ``pick_place(pick_xy, place_xy, rotation)``: one suction (or grasp) primitive: go above
+      `pick_xy`, descend until contact, attach the topmost body touched, lift, move above `place_xy`,
+      rotate the held object by `rotation` radians about z, descend until contact, release, settle.
+    """
+
+    @property
+    def objects(self) -> tuple[str, ...]: ...
+
+    def observe(self) -> Observation: ...
+
+    def pick_place(
+        self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
+    ) -> PickPlaceResult: ...
