@@ -14,6 +14,7 @@ from .graph import (
     SceneGraphError,
     SceneGraphParseError,
 )
+from .memory import Memory, MemoryStoreError, Retrieved, Transition
 
 __all__ = [
     "DEFAULT_RELATIONS",
@@ -24,5 +25,9 @@ __all__ = [
     "SceneGraph",
     "SceneGraphError",
     "SceneGraphParseError",
+    "Memory",
+    "MemoryStoreError",
+    "Retrieved",
+    "Transition",
     "edit_distance",
 ]
