@@ -1,0 +1,61 @@
+"""The evaluation oracle's definitions on hand-made ground truth (no physics)."""
+
+from __future__ import annotations
+
+from ive.scene.graph import NEAR, STACKED_ON, Relation
+from ive.sim.oracle import BEHIND, IN_FRONT_OF, LEFT_OF, TABLE, Contact, ObjectPose, OracleConfig, evaluation_graph
+
+
+def box(x: float, y: float, z0: float, size: float = 0.07) -> ObjectPose:
+    h = size / 2
+    return ObjectPose((x, y, z0 + h), (0, 0, 0, 1), (x - h, y - h, z0), (x + h, y + h, z0 + size))
+
+
+def touching(a: str, b: str) -> Contact:
+    return Contact(a, b, (0, 0, 0), (0, 0, 1))
+
+
+def test_a_supported_object_in_contact_is_stacked_on_its_support():
+    poses = {"a": box(0.5, 0.0, 0.07), "b": box(0.5, 0.0, 0.0)}
+    graph = evaluation_graph(poses, [touching("a", "b"), touching("b", TABLE)])
+    assert graph.edges == (Relation("a", STACKED_ON, "b"),)
+
+
+def test_without_contact_a_raised_object_is_not_stacked():
+    poses = {"a": box(0.5, 0.0, 0.2), "b": box(0.5, 0.0, 0.0)}
+    assert STACKED_ON not in {e.relation for e in evaluation_graph(poses, [])}
+
+
+def test_objects_side_by_side_on_the_table_are_near_not_stacked():
+    poses = {"a": box(0.5, 0.0, 0.0), "b": box(0.5, 0.08, 0.0)}
+    assert evaluation_graph(poses, [touching("a", "b")]).edges == (Relation("a", NEAR, "b"),)
+
+
+def test_near_is_coarse_objects_a_hand_apart_are_unrelated():
+    poses = {"a": box(0.5, 0.0, 0.0), "b": box(0.5, 0.07 + 0.05, 0.0)}
+    assert evaluation_graph(poses).edges == ()
+    assert evaluation_graph(poses, config=OracleConfig(near_gap=0.06)).edges == (Relation("a", NEAR, "b"),)
+
+
+def test_the_fine_level_names_directions():
+    poses = {"a": box(0.4, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}
+    graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
+    assert graph.edges == (Relation("a", LEFT_OF, "b"),)
+
+
+def test_an_object_on_a_thin_floor_is_stacked_but_one_leaning_from_the_table_is_not():
+    floor = ObjectPose((0.5, 0.0, 0.015), (0, 0, 0, 1), (0.42, -0.08, 0.0), (0.58, 0.08, 0.03))  # a pan
+    inside = box(0.5, 0.0, 0.009)
+    leaning = ObjectPose((0.5, 0.1, 0.04), (0, 0, 0, 1), (0.45, 0.05, 0.0), (0.55, 0.15, 0.08))
+    graph = evaluation_graph({"a": inside, "pan": floor}, [touching("a", "pan")])
+    assert graph.edges == (Relation("a", STACKED_ON, "pan"),)
+    graph = evaluation_graph({"a": leaning, "pan": floor}, [touching("a", "pan")])
+    assert STACKED_ON not in {e.relation for e in graph}
+
+
+def test_the_fine_level_uses_y_for_front_and_behind_and_drops_far_pairs():
+    poses = {"a": box(0.5, -0.1, 0.0), "b": box(0.5, 0.0, 0.0), "c": box(0.5, 0.3, 0.0)}
+    graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
+    assert graph.edges == (Relation("a", IN_FRONT_OF, "b"),)
+    poses = {"a": box(0.5, 0.1, 0.0), "b": box(0.5, 0.0, 0.0)}
+    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", BEHIND, "b"),)
