@@ -1,1 +1,73 @@
-"""ive.perception"""
+"""Perception: RGB-D observation (depth, segmentation masks, camera model) -> object geometry,
+free space, drop points and the agent's own Stacked On / Near relations.
+
+The same code would drive a real robot: it reads only `ive.world.Observation`, never simulator state.
+"""
+
+from ive.perception.drop_points import (
+    CELL_MARGIN,
+    DROP_OFFSET,
+    EDGE_MARGIN,
+    PLACE_GAP,
+    RELATION_OFFSET,
+    SIZE_FACTOR,
+    TOUCH_MARGIN,
+    DropPoint,
+    arrange_drop,
+    cell_drop,
+    fits,
+    free_clearance,
+    placement_map,
+    side_drop,
+    side_nominal,
+    side_window,
+    stack_drop,
+)
+from ive.perception.geometry import GROUND_TOLERANCE, TOP_SURFACE_BAND, ObjectGeometry, Perception, perceive
+from ive.perception.relations import (
+    NEAR_GAP,
+    STACK_MIN_LIFT,
+    STACK_MIN_OVERLAP,
+    bbox_gap,
+    describe_relations,
+    is_stacked_on,
+    relations_from,
+    rests_over,
+    support_of,
+    within,
+)
+
+__all__ = [
+    "CELL_MARGIN",
+    "DROP_OFFSET",
+    "EDGE_MARGIN",
+    "GROUND_TOLERANCE",
+    "NEAR_GAP",
+    "PLACE_GAP",
+    "RELATION_OFFSET",
+    "SIZE_FACTOR",
+    "STACK_MIN_LIFT",
+    "STACK_MIN_OVERLAP",
+    "TOP_SURFACE_BAND",
+    "TOUCH_MARGIN",
+    "DropPoint",
+    "ObjectGeometry",
+    "Perception",
+    "arrange_drop",
+    "bbox_gap",
+    "cell_drop",
+    "describe_relations",
+    "fits",
+    "free_clearance",
+    "is_stacked_on",
+    "perceive",
+    "placement_map",
+    "relations_from",
+    "rests_over",
+    "side_drop",
+    "side_nominal",
+    "side_window",
+    "stack_drop",
+    "support_of",
+    "within",
+]

@@ -1,0 +1,136 @@
+"""The agent's own scene relations from perception: Stacked On and Near, measured in the top RGB-D view.
+
+This is what a symbolic Scene Describer can call instead of (or to check) a VLM. It sees only the
+observation (depth, masks, camera model) and is deliberately a different procedure from the
+simulator's evaluation oracle (`ive.sim.oracle`, which reads ground-truth poses and contacts): the
+two can disagree, as the paper's describer and evaluator can. It knows nothing of simulators.
+
+Definitions (top view; thresholds in metres):
+
+- ``<a, Stacked On, b>``: the footprints (visible masks, convex-filled) of a and b share at least
+  `STACK_MIN_OVERLAP` of the smaller one (so a ring over a small object counts: the object shows
+  through the hole), and a sits above b where they meet: a's median
+  height exceeds the median height of b's pixels bordering a (within `BORDER_PIXELS`) by
+  `STACK_MIN_LIFT`. This holds for a block on a block and for an object inside a bowl, and not for
+  an object beside a taller one. With several candidate supports, a rests on the highest one.
+- ``<a, Near, b>``: the xy gap between their footprints' bounding boxes is below `NEAR_GAP`, and
+  neither is Stacked On the other.
+- An object not seen from the top (fully covered) gets no edges: perception cannot say where it is.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+
+from ive.perception.geometry import ObjectGeometry, Perception, perceive
+from ive.perception.masks import dilate
+from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
+from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
+
+STACK_MIN_OVERLAP = 0.1
+"""Share of the smaller footprint that the two footprints must share for a to be on b."""
+
+STACK_MIN_LIFT = 0.005
+"""How far (m) a's median height must exceed b's surface around a."""
+
+BORDER_PIXELS = 2
+"""Width (pixels) of the band around a in which b's supporting surface is measured."""
+
+MIN_BORDER_PIXELS = 3
+"""Fewest b pixels in that band to count as evidence of b's surface."""
+
+NEAR_GAP = 0.02
+"""Largest xy gap (m) between two footprints' bounding boxes for them to be Near."""
+
+
+def describe_relations(
+    observation: Observation, objects: Iterable[str] | None = None, workspace: Workspace = DEFAULT_WORKSPACE
+) -> SceneGraph:
+    """The scene graph of Stacked On and Near relations perception sees (nodes: `objects`, default all)."""
+    names = sorted(observation.objects if objects is None else objects)
+    perception = perceive(observation, workspace)
+    return relations_from(perception, names)
+
+
+def relations_from(perception: Perception, names: Iterable[str]) -> SceneGraph:
+    """`describe_relations` on an already measured view."""
+    names = sorted(names)
+    seen = [perception.objects[n] for n in names if n in perception.objects and perception.objects[n].visible]
+    supports = {a.name: support_of(a, seen, perception) for a in seen}
+    edges = [Relation(a, STACKED_ON, b) for a, b in supports.items() if b is not None]
+    stacked = {frozenset(e[::2]) for e in edges}
+    for i, a in enumerate(seen):
+        for b in seen[i + 1 :]:
+            if frozenset((a.name, b.name)) not in stacked and bbox_gap(a, b) < NEAR_GAP:
+                edges.append(Relation(a.name, NEAR, b.name))
+    return SceneGraph(names, _drop_cycles(edges))
+
+
+def support_of(top: ObjectGeometry, candidates: Iterable[ObjectGeometry], perception: Perception) -> str | None:
+    """The object `top` rests on as seen from above, or None (it stands on the table)."""
+    best: tuple[float, str] | None = None
+    border = dilate(top.mask, BORDER_PIXELS) & ~top.mask
+    top_height = float(np.median(top.points[:, 2]))
+    for below in candidates:
+        if below.name == top.name:
+            continue
+        shared = float((top.footprint & below.footprint).sum())
+        overlap = shared / max(1, min(top.footprint_count, below.footprint_count))
+        surface = perception.heights[border & below.mask]
+        if overlap < STACK_MIN_OVERLAP or len(surface) < MIN_BORDER_PIXELS:
+            continue
+        surface_height = float(np.median(surface))
+        if top_height >= surface_height + STACK_MIN_LIFT and (best is None or surface_height > best[0]):
+            best = (surface_height, below.name)
+    return None if best is None else best[1]
+
+
+def is_stacked_on(top: str, below: str, perception: Perception) -> bool:
+    """Whether perception sees `top` resting on `below` (the Stacked On rule above)."""
+    a, b = perception.objects.get(top), perception.objects.get(below)
+    if a is None or b is None or not a.visible or not b.visible:
+        return False
+    seen = [g for g in perception.objects.values() if g.visible]
+    return support_of(a, seen, perception) == below
+
+
+def rests_over(top: ObjectGeometry, below_before: ObjectGeometry, perception: Perception) -> bool:
+    """Whether `top` now lies over `below` as it was seen earlier (`below_before`), above its old top.
+
+    How a stack is recognised when the upper object hides the lower one (a wide object on a small
+    block), so `support_of` has no visible surface of it to go by: `top` covers at least
+    `STACK_MIN_OVERLAP` of `below`'s earlier footprint, and its pixels there are, at the median,
+    `STACK_MIN_LIFT` above `below`'s earlier top height.
+    """
+    if not top.visible or not below_before.visible:
+        return False
+    over = top.mask & below_before.footprint
+    if over.sum() < STACK_MIN_OVERLAP * below_before.footprint_count:
+        return False
+    return float(np.median(perception.heights[over])) >= below_before.top_height + STACK_MIN_LIFT
+
+
+def within(a: ObjectGeometry, b: ObjectGeometry, distance: float, perception: Perception) -> bool:
+    """Whether b's visible pixels come within `distance` (m, chessboard, rounded up to whole pixels) of a's:
+    the same free-space measure the drop points are chosen by, so an object placed in a concavity of a
+    neighbour's outline (a star beside a heart) is not judged to touch it by their bounding boxes."""
+    steps = max(1, math.ceil(distance / perception.pixel_pitch))
+    return bool((dilate(a.mask, steps) & b.mask).any())
+
+
+def bbox_gap(a: ObjectGeometry, b: ObjectGeometry) -> float:
+    """Euclidean xy gap (m) between two footprints' bounding boxes (0 when they overlap)."""
+    ax0, ax1, ay0, ay1 = a.bbox
+    bx0, bx1, by0, by1 = b.bbox
+    dx = max(0.0, ax0 - bx1, bx0 - ax1)
+    dy = max(0.0, ay0 - by1, by0 - ay1)
+    return float(np.hypot(dx, dy))
+
+
+def _drop_cycles(edges: list[Relation]) -> list[Relation]:
+    """Two objects each seen on the other (a measurement artefact): keep neither Stacked On edge."""
+    stacked = {(e.subject, e.object) for e in edges if e.relation == STACKED_ON}
+    return [e for e in edges if e.relation != STACKED_ON or (e.object, e.subject) not in stacked]
