@@ -6,6 +6,7 @@ this file; the agent's modules see only `ChatModel`. Nothing here knows about pr
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
@@ -22,6 +23,11 @@ class ImagePart:
 
     png: bytes
     label: str = ""
+
+    @property
+    def sha256(self) -> str:
+        """Hex SHA-256 of the PNG bytes: how caches and call logs name an image without storing it."""
+        return hashlib.sha256(self.png).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,14 @@ class ChatRequest:
     grammar: str | None = None
     module: str = ""
 
+    def __post_init__(self) -> None:
+        if not self.messages:
+            raise ValueError("a chat request needs at least one message")
+        if self.temperature < 0:
+            raise ValueError(f"temperature must be >= 0, got {self.temperature}")
+        if self.max_tokens < 1:
+            raise ValueError(f"max_tokens must be >= 1, got {self.max_tokens}")
+
 
 @dataclass(frozen=True)
 class Usage:
@@ -60,7 +74,12 @@ class Usage:
 
 @dataclass(frozen=True)
 class Completion:
-    """A model's reply with what it cost: tokens, seconds, and which model produced it."""
+    """A model's reply with what it cost: tokens, seconds, and which model produced it.
+
+    ``cached`` is true when the reply came from the record/replay cache (the usage, latency and
+    cost are then those recorded with it); ``finish_reason`` is the backend's own word for why
+    generation stopped (``"stop"``, ``"length"``...), empty when it gave none.
+    """
 
     text: str
     model: str
@@ -68,6 +87,7 @@ class Completion:
     latency_s: float = 0.0
     cost_usd: float | None = None
     cached: bool = False
+    finish_reason: str = ""
 
 
 @runtime_checkable
@@ -82,3 +102,9 @@ class ChatModel(Protocol):
     def name(self) -> str: ...
 
     def complete(self, request: ChatRequest) -> Completion: ...
+
+
+def accepts_grammar(model: ChatModel) -> bool:
+    """Whether `model` constrains its replies by `ChatRequest.grammar` (a backend says so with an
+    ``accepts_grammar`` attribute; one that does not is taken to ignore grammars)."""
+    return bool(getattr(model, "accepts_grammar", False))
