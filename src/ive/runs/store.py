@@ -1,0 +1,384 @@
+"""The run store: one SQLite file per run holding every episode, cycle, interaction and model call.
+
+Each interaction is written in one transaction together with the cycle that planned it and the model
+calls it made, so a run killed at any moment (kill -9 included) holds only complete interactions and
+`--resume` continues from the last one with nothing lost or duplicated. WAL journaling keeps writes
+cheap; a process crash cannot lose a committed row.
+
+Tables (JSON in TEXT columns, scene graphs in the paper's text format):
+  meta(key, value)            config, method, start time, versions
+  episodes(episode, ...)      seed and starting graphs and poses of each episode
+  cycles(cycle, first_step, record)   one plan: retrieved graphs, proposals, verdicts, executed skills
+  steps(step, ...)            one interaction: skill, outcome, agent and evaluation graphs, poses
+  model_calls(id, ...)        module, prompt, image hashes, reply, tokens, latency, cost, error
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS episodes (
+    episode INTEGER PRIMARY KEY,
+    seed INTEGER NOT NULL,
+    first_step INTEGER NOT NULL,
+    agent_graph TEXT NOT NULL,
+    eval_graph TEXT NOT NULL,
+    poses TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS cycles (
+    cycle INTEGER PRIMARY KEY,
+    first_step INTEGER NOT NULL,
+    record TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS steps (
+    step INTEGER PRIMARY KEY,
+    episode INTEGER NOT NULL REFERENCES episodes(episode),
+    cycle INTEGER NOT NULL REFERENCES cycles(cycle),
+    skill TEXT NOT NULL,
+    succeeded INTEGER NOT NULL,
+    outcome TEXT NOT NULL,
+    agent_before TEXT NOT NULL,
+    agent_graph TEXT NOT NULL,
+    eval_graph TEXT NOT NULL,
+    poses TEXT NOT NULL,
+    action_key TEXT NOT NULL,
+    seconds REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS model_calls (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    cycle INTEGER NOT NULL,
+    step INTEGER,
+    module TEXT NOT NULL,
+    attempt INTEGER NOT NULL,
+    model TEXT NOT NULL,
+    prompt TEXT NOT NULL,
+    image_hashes TEXT NOT NULL,
+    response TEXT NOT NULL,
+    prompt_tokens INTEGER NOT NULL,
+    completion_tokens INTEGER NOT NULL,
+    latency_s REAL NOT NULL,
+    cost_usd REAL,
+    cached INTEGER NOT NULL,
+    error TEXT NOT NULL
+);
+"""
+
+
+class RunStoreError(ValueError):
+    """The store is missing, unreadable, or asked to record something inconsistent."""
+
+
+@dataclass(frozen=True)
+class PoseRecord:
+    """Ground-truth pose of one object: centre (m), quaternion (x, y, z, w), extent (dx, dy, dz in m)."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    extent: tuple[float, float, float]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"position": list(self.position), "orientation": list(self.orientation), "extent": list(self.extent)}
+
+    @classmethod
+    def from_dict(cls, record: Mapping[str, Sequence[float]]) -> PoseRecord:
+        return cls(tuple(record["position"]), tuple(record["orientation"]), tuple(record["extent"]))
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """How an episode began: its layout seed, first step, and the scene at its start."""
+
+    episode: int
+    seed: int
+    first_step: int
+    agent_graph: str
+    eval_graph: str
+    poses: Mapping[str, PoseRecord]
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """One plan of the loop (`CyclePlan.to_dict()` plus timings), numbered in run order."""
+
+    cycle: int
+    first_step: int
+    record: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """One interaction: the skill attempted and the scene after it, as the agent and the oracle saw it.
+
+    `action_key` is the coarse action the metrics use (pick and place grid cells, e.g. ``"B3>D7"``);
+    `outcome` is the skill outcome as JSON (succeeded, failure kind, message, points, what moved).
+    """
+
+    step: int
+    episode: int
+    cycle: int
+    skill: str
+    succeeded: bool
+    outcome: dict[str, Any]
+    agent_before: str
+    agent_graph: str
+    eval_graph: str
+    poses: Mapping[str, PoseRecord]
+    action_key: str
+    seconds: float
+
+
+@dataclass(frozen=True)
+class CallRecord:
+    """One model call, as accounted in the store."""
+
+    cycle: int
+    step: int | None
+    module: str
+    attempt: int
+    model: str
+    prompt: str
+    image_hashes: tuple[str, ...]
+    response: str
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    latency_s: float = 0.0
+    cost_usd: float | None = None
+    cached: bool = False
+    error: str = ""
+    id: int | None = field(default=None, compare=False)
+
+
+class RunStore:
+    """A run's SQLite store. `RunStore.create(path)` for a new run, `RunStore.open(path)` for an existing one."""
+
+    def __init__(self, db: sqlite3.Connection, path: Path) -> None:
+        self._db = db
+        self.path = path
+
+    @classmethod
+    def create(cls, path: Path) -> RunStore:
+        if path.exists():
+            raise RunStoreError(f"{path} already exists: continue it with --resume, or choose another --out")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return cls._connect(path)
+
+    @classmethod
+    def open(cls, path: Path) -> RunStore:
+        if not path.is_file():
+            raise RunStoreError(f"no run store at {path}: is it a run directory written by `ive explore`?")
+        return cls._connect(path)
+
+    @classmethod
+    def _connect(cls, path: Path) -> RunStore:
+        try:
+            db = sqlite3.connect(path, isolation_level=None)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=NORMAL")
+            db.executescript(SCHEMA)
+        except sqlite3.DatabaseError as error:
+            raise RunStoreError(f"{path} is not a readable run store: {error}") from None
+        return cls(db, path)
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> RunStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- meta ------------------------------------------------------------------------------------
+
+    def set_meta(self, key: str, value: Any) -> None:
+        self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value)))
+
+    def get_meta(self, key: str, default: Any = None) -> Any:
+        row = self._db.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if row is None else json.loads(row[0])
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.get_meta("config", {})
+
+    # --- writing ---------------------------------------------------------------------------------
+
+    def begin_episode(self, episode: EpisodeRecord) -> None:
+        self._db.execute(
+            "INSERT OR REPLACE INTO episodes VALUES (?, ?, ?, ?, ?, ?)",
+            (
+                episode.episode,
+                episode.seed,
+                episode.first_step,
+                episode.agent_graph,
+                episode.eval_graph,
+                _poses_json(episode.poses),
+            ),
+        )
+
+    def record_interaction(
+        self, step: StepRecord, cycle: CycleRecord | None = None, calls: Iterable[CallRecord] = ()
+    ) -> None:
+        """Write one interaction atomically, with its cycle (if new) and the model calls made for it."""
+        with self._transaction():
+            if cycle is not None:
+                self._db.execute(
+                    "INSERT INTO cycles VALUES (?, ?, ?)", (cycle.cycle, cycle.first_step, json.dumps(cycle.record))
+                )
+            self._db.execute(
+                "INSERT INTO steps VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    step.step,
+                    step.episode,
+                    step.cycle,
+                    step.skill,
+                    int(step.succeeded),
+                    json.dumps(step.outcome),
+                    step.agent_before,
+                    step.agent_graph,
+                    step.eval_graph,
+                    _poses_json(step.poses),
+                    step.action_key,
+                    step.seconds,
+                ),
+            )
+            self._insert_calls(calls)
+
+    def record_cycle(self, cycle: CycleRecord, calls: Iterable[CallRecord] = ()) -> None:
+        """Write a cycle that executed nothing (every plan unusable), with its model calls."""
+        with self._transaction():
+            self._db.execute(
+                "INSERT INTO cycles VALUES (?, ?, ?)", (cycle.cycle, cycle.first_step, json.dumps(cycle.record))
+            )
+            self._insert_calls(calls)
+
+    def update_cycle(self, cycle: int, record: dict[str, Any]) -> None:
+        """Replace a cycle's record (to add what is known only once it ends, e.g. its timings)."""
+        self._db.execute("UPDATE cycles SET record = ? WHERE cycle = ?", (json.dumps(record), cycle))
+
+    def _insert_calls(self, calls: Iterable[CallRecord]) -> None:
+        self._db.executemany(
+            "INSERT INTO model_calls (cycle, step, module, attempt, model, prompt, image_hashes, response, "
+            "prompt_tokens, completion_tokens, latency_s, cost_usd, cached, error) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [
+                (
+                    c.cycle,
+                    c.step,
+                    c.module,
+                    c.attempt,
+                    c.model,
+                    c.prompt,
+                    json.dumps(list(c.image_hashes)),
+                    c.response,
+                    c.prompt_tokens,
+                    c.completion_tokens,
+                    c.latency_s,
+                    c.cost_usd,
+                    int(c.cached),
+                    c.error,
+                )
+                for c in calls
+            ],
+        )
+
+    class _Transaction:
+        def __init__(self, db: sqlite3.Connection) -> None:
+            self.db = db
+
+        def __enter__(self) -> None:
+            self.db.execute("BEGIN IMMEDIATE")
+
+        def __exit__(self, kind, error, traceback) -> None:
+            if kind is None:
+                self.db.execute("COMMIT")
+            else:
+                self.db.execute("ROLLBACK")
+                if isinstance(error, sqlite3.IntegrityError):
+                    raise RunStoreError(f"the store already holds this record: {error}") from error
+
+    def _transaction(self) -> RunStore._Transaction:
+        return RunStore._Transaction(self._db)
+
+    # --- reading ---------------------------------------------------------------------------------
+
+    def count_steps(self) -> int:
+        return self._db.execute("SELECT COUNT(*) FROM steps").fetchone()[0]
+
+    def next_cycle(self) -> int:
+        return self._db.execute("SELECT COALESCE(MAX(cycle) + 1, 0) FROM cycles").fetchone()[0]
+
+    def steps(self) -> Iterator[StepRecord]:
+        rows = self._db.execute(
+            "SELECT step, episode, cycle, skill, succeeded, outcome, agent_before, agent_graph, eval_graph, poses, "
+            "action_key, seconds FROM steps ORDER BY step"
+        )
+        for row in rows.fetchall():
+            step, episode, cycle, skill, succeeded, outcome, before, agent, evaluation, poses, key, seconds = row
+            yield StepRecord(
+                step,
+                episode,
+                cycle,
+                skill,
+                bool(succeeded),
+                json.loads(outcome),
+                before,
+                agent,
+                evaluation,
+                _poses_from_json(poses),
+                key,
+                seconds,
+            )
+
+    def episodes(self) -> list[EpisodeRecord]:
+        rows = self._db.execute("SELECT * FROM episodes ORDER BY episode").fetchall()
+        return [EpisodeRecord(*row[:5], _poses_from_json(row[5])) for row in rows]
+
+    def cycles(self) -> Iterator[CycleRecord]:
+        for cycle, first_step, record in self._db.execute("SELECT * FROM cycles ORDER BY cycle").fetchall():
+            yield CycleRecord(cycle, first_step, json.loads(record))
+
+    def model_calls(self) -> Iterator[CallRecord]:
+        rows = self._db.execute(
+            "SELECT id, cycle, step, module, attempt, model, prompt, image_hashes, response, prompt_tokens, "
+            "completion_tokens, latency_s, cost_usd, cached, error FROM model_calls ORDER BY id"
+        )
+        for row in rows.fetchall():
+            id_, cycle, step, module, attempt, model, prompt, hashes, response, pt, ct, latency, cost, cached, err = row
+            yield CallRecord(
+                cycle, step, module, attempt, model, prompt, tuple(json.loads(hashes)), response,
+                pt, ct, latency, cost, bool(cached), err, id_,
+            )  # fmt: skip
+
+    def call_totals(self) -> dict[str, Any]:
+        """Calls, failed calls, tokens, latency and cost over the whole run."""
+        row = self._db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(error != ''), 0), COALESCE(SUM(prompt_tokens), 0), "
+            "COALESCE(SUM(completion_tokens), 0), COALESCE(SUM(latency_s), 0), SUM(cost_usd), "
+            "COALESCE(SUM(cached), 0) FROM model_calls"
+        ).fetchone()
+        calls, failed, prompt, completion, latency, cost, cached = row
+        return {
+            "model_calls": calls,
+            "failed_model_calls": failed,
+            "prompt_tokens": prompt,
+            "completion_tokens": completion,
+            "model_latency_s": latency,
+            "cost_usd": cost,
+            "cached_model_calls": cached,
+        }
+
+
+def _poses_json(poses: Mapping[str, PoseRecord]) -> str:
+    return json.dumps({name: pose.to_dict() for name, pose in poses.items()})
+
+
+def _poses_from_json(text: str) -> dict[str, PoseRecord]:
+    return {name: PoseRecord.from_dict(record) for name, record in json.loads(text).items()}

@@ -1,0 +1,123 @@
+"""A run's metrics and plots, computed from its store: metrics.json, growth.png, entropy.png.
+
+The metrics are those of `ive.metrics` (the paper's Appendix A) on the **evaluation** scene graphs,
+never the agent's own; the action of an interaction is its pick cell > place cell, the same for every
+method. Everything here is recomputable from `ive runs steps DIR`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ive.metrics import Interaction, state_entropy, summarize, visited_states  # noqa: E402
+from ive.runs.config import ExploreConfig  # noqa: E402
+from ive.runs.store import RunStore  # noqa: E402
+from ive.scene.graph import SceneGraph  # noqa: E402
+
+
+def interactions_of(store: RunStore) -> list[Interaction]:
+    """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
+    starts = {e.episode: SceneGraph.parse(e.eval_graph) for e in store.episodes()}
+    interactions = []
+    previous: tuple[int, SceneGraph] | None = None
+    for step in store.steps():
+        after = SceneGraph.parse(step.eval_graph)
+        before = previous[1] if previous is not None and previous[0] == step.episode else starts[step.episode]
+        interactions.append(Interaction(before, step.action_key, after, step.episode))
+        previous = (step.episode, after)
+    return interactions
+
+
+def entropy_curve(interactions: list[Interaction]) -> list[float]:
+    """State entropy of the visits so far, after each interaction (nats)."""
+    curve = []
+    for i in range(1, len(interactions) + 1):
+        curve.append(state_entropy(visited_states(interactions[:i])))
+    return curve
+
+
+def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
+    interactions = interactions_of(store)
+    if not interactions:
+        raise ValueError("the run has no interactions yet: nothing to summarise")
+    summary = summarize(interactions).to_dict()
+    steps = list(store.steps())
+    seen: set[SceneGraph] = set()
+    episodes: set[int] = set()
+    new = 0  # interactions that led to a graph never visited before (episode starts count as visited)
+    for interaction in interactions:
+        if interaction.episode not in episodes:
+            episodes.add(interaction.episode)
+            seen.add(interaction.state)
+        new += interaction.next_state not in seen
+        seen.add(interaction.next_state)
+    failures = [s for s in steps if not s.succeeded]
+    phases: Counter[str] = Counter()
+    for cycle in store.cycles():
+        phases.update(cycle.record.get("seconds", {}))
+    wall = sum(s.seconds for s in steps)
+    agent_graphs = {s.agent_graph for s in steps if s.agent_graph}
+    return {
+        "method": config.method,
+        "offline": config.offline,
+        "model": config.model,
+        "preset": config.preset,
+        "seed": config.seed,
+        **summary,
+        "new_unique_per_interaction": new / len(interactions),
+        "entropy_curve": entropy_curve(interactions),
+        "agent_unique_scene_graphs": len(agent_graphs),
+        "failures": len(failures),
+        "failure_kinds": dict(Counter(s.outcome.get("failure") or "unknown" for s in failures)),
+        "cycles": sum(1 for _ in store.cycles()),
+        "wall_s": wall,
+        "seconds_per_interaction": wall / len(steps),
+        "seconds_by_phase": dict(phases),
+        **store.call_totals(),
+    }
+
+
+def write_metrics(out: Path, config: ExploreConfig) -> tuple[dict[str, Any], list[Path]]:
+    """Write metrics.json and the plots into the run directory `out`; returns the metrics and plot paths."""
+    with RunStore.open(out / "run.sqlite") as store:
+        metrics = compute_metrics(store, config)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return metrics, [plot_growth(metrics, out / "growth.png"), plot_entropy(metrics, out / "entropy.png")]
+
+
+def plot_growth(metrics: dict[str, Any], path: Path) -> Path:
+    curve = metrics["growth_curve"]
+    figure, axes = plt.subplots(figsize=(5, 3.2), dpi=120)
+    axes.plot(range(1, len(curve) + 1), curve, color="tab:blue", label=metrics["method"])
+    axes.set_xlabel("interactions")
+    axes.set_ylabel("unique scene graphs")
+    axes.set_title(f"Unique evaluation scene graphs ({metrics['method']}, seed {metrics['seed']})", fontsize=9)
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def plot_entropy(metrics: dict[str, Any], path: Path) -> Path:
+    curve = metrics["entropy_curve"]
+    figure, axes = plt.subplots(figsize=(5, 3.2), dpi=120)
+    axes.plot(range(1, len(curve) + 1), curve, color="tab:orange", label=metrics["method"])
+    axes.set_xlabel("interactions")
+    axes.set_ylabel("state entropy (nats)")
+    axes.set_title(f"Entropy of visited evaluation graphs ({metrics['method']})", fontsize=9)
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)
+    return path

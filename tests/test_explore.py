@@ -1,0 +1,172 @@
+"""End-to-end runs of the IVE loop: the run store, `ive runs steps`, resume after kill -9, ablations."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from ive.cli import app
+from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.explore import explore
+from ive.runs.store import RunStore
+from ive.scene import SceneGraph
+
+runner = CliRunner()
+
+
+def cycles_of(out: Path) -> list[dict]:
+    with RunStore.open(out / "run.sqlite") as store:
+        return [c.record for c in store.cycles()]
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("runs") / "ive"
+    explore(ExploreConfig(steps=8, episode_length=5), out)
+    return out
+
+
+def test_a_short_run_writes_a_complete_run_directory(short_run: Path):
+    for name in ("config.json", "run.sqlite", "metrics.json", "growth.png", "entropy.png"):
+        assert (short_run / name).is_file(), name
+    metrics = json.loads((short_run / "metrics.json").read_text())
+    assert metrics["interactions"] == 8
+    assert metrics["episodes"] == 2  # episode_length 5: a new seeded layout after 5 interactions
+    assert metrics["offline"] is True and metrics["method"] == "ive"
+    assert len(metrics["growth_curve"]) == 8
+    assert 1 <= metrics["unique_scene_graphs"] <= 10
+    frames = sorted(p.name for p in (short_run / "frames").iterdir())
+    assert "step00000_top.png" in frames and "step00007_front.png" in frames
+    assert "episode001_start_top.png" in frames
+
+
+def test_every_interaction_records_graphs_poses_skills_and_the_plan(short_run: Path):
+    with RunStore.open(short_run / "run.sqlite") as store:
+        steps = list(store.steps())
+        episodes = store.episodes()
+        cycles = list(store.cycles())
+    assert [s.step for s in steps] == list(range(8))
+    assert [e.first_step for e in episodes] == [0, 5]
+    for step in steps:
+        SceneGraph.parse(step.eval_graph)
+        SceneGraph.parse(step.agent_graph)
+        assert set(step.poses) == {"yellow block", "white heart", "blue ring", "red round", "green star"}
+        assert step.skill != "none"
+    first = cycles[0].record
+    assert first["attempts"] and first["executed"]
+    assert first["source"] in ("approved", "fallback:arrange", "declutter")
+
+
+def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):
+    result = runner.invoke(app, ["runs", "steps", str(short_run)])
+    assert result.exit_code == 0, result.output
+    lines = [json.loads(line) for line in result.output.splitlines()]
+    assert len(lines) == 8
+    first = lines[0]
+    for key in ("step", "episode", "agent_graph", "eval_graph", "poses", "skills", "outcomes"):
+        assert key in first
+    pose = next(iter(first["poses"].values()))
+    assert len(pose["position"]) == 3 and len(pose["orientation"]) == 4 and len(pose["extent"]) == 3
+
+
+def test_resume_after_kill_minus_nine_loses_and_duplicates_nothing(tmp_path: Path):
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "ive.cli", "explore", "--steps", "14", "--out", str(out), "--no-frames"]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (out / "run.sqlite").exists() and _steps(out) >= 3:
+            break
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    done = _steps(out)
+    assert 3 <= done < 14, "the run must be killed part-way"
+    result = runner.invoke(app, ["explore", "--resume", str(out)])
+    assert result.exit_code == 0, result.output
+    with sqlite3.connect(out / "run.sqlite") as db:
+        steps = [row[0] for row in db.execute("SELECT step FROM steps ORDER BY step")]
+        cycles = [row[0] for row in db.execute("SELECT cycle FROM cycles")]
+    assert steps == list(range(14))
+    assert len(cycles) == len(set(cycles))
+    assert json.loads((out / "metrics.json").read_text())["interactions"] == 14
+
+
+def _steps(out: Path) -> int:
+    try:
+        with sqlite3.connect(out / "run.sqlite") as db:
+            return db.execute("SELECT COUNT(*) FROM steps").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+def test_resume_restores_the_world_where_it_was_left(tmp_path: Path):
+    out = tmp_path / "run"
+    explore(ExploreConfig(steps=4, save_frames=False), out)
+    with RunStore.open(out / "run.sqlite") as store:
+        store.set_meta("config", {**store.config, "steps": 6})
+        last = list(store.steps())[-1]
+    from ive.runs.explore import _Session
+
+    config = ExploreConfig(steps=6, save_frames=False)
+    with RunStore.open(out / "run.sqlite") as store, _Session(config, out, store) as session:
+        session.restore()
+        poses = session.env.object_poses()
+        for name, pose in last.poses.items():
+            assert poses[name].position == pytest.approx(pose.position, abs=2e-3)
+
+
+@pytest.mark.parametrize(
+    ("flags", "check"),
+    [
+        (["--no-verifier"], lambda cycles: all(a["verdict"] is None for c in cycles for a in c["attempts"])),
+        (["--no-memory"], lambda cycles: all(c["retrieved"] == [] for c in cycles)),
+        (["--explorer", "rule"], lambda cycles: all(c["attempts"][0]["reasoning"].startswith("rule") for c in cycles)),
+        (
+            ["--agent", "random"],
+            lambda cycles: all(len(c["executed"]) == 1 and c["source"] == "unverified" for c in cycles),
+        ),
+    ],
+)
+def test_each_ablation_flag_changes_the_loop_as_documented(tmp_path: Path, flags, check):
+    out = tmp_path / "ablation"
+    result = runner.invoke(app, ["explore", "--steps", "4", "--out", str(out), "--no-frames", *flags])
+    assert result.exit_code == 0, result.output
+    cycles = cycles_of(out)
+    assert cycles and check(cycles)
+
+
+def test_the_full_agent_retrieves_and_verifies(short_run: Path):
+    cycles = cycles_of(short_run)
+    assert any(c["retrieved"] for c in cycles[1:])
+    assert all(a["verdict"] is not None for c in cycles for a in c["attempts"] if a["skills"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--steps", "0"], "steps must be at least 1"),
+        (["--agent", "smart"], "agent must be one of"),
+        (["--explorer", "vlm"], "needs a model"),
+        (["--resume", "/nonexistent/run"], "no config file"),
+    ],
+)
+def test_bad_arguments_get_a_one_line_error(tmp_path: Path, args, message):
+    result = runner.invoke(app, ["explore", "--out", str(tmp_path / "x"), *args])
+    assert result.exit_code == 2
+    assert message in result.output
+    assert "Traceback" not in result.output
+
+
+def test_config_rejects_unknown_fields():
+    with pytest.raises(ConfigError, match="unknown config fields: colour"):
+        ExploreConfig.from_dict({"colour": "red"})
