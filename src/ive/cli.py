@@ -1,22 +1,361 @@
-"""The `ive` command: a thin layer over library calls, one function per command."""
+"""The `ive` command: a thin layer over library calls, one function per command.
+
+Every command turns its options into a library call and renders the result with Rich; errors from
+bad input become a one-line message and exit code 2, never a traceback.
+"""
 
 from __future__ import annotations
 
+import json
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated
+
 import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 app = typer.Typer(
     name="ive",
     help="Imagine, Verify, Execute: VLM-guided exploration of tabletop scenes, and its metrics.",
     no_args_is_help=True,
     add_completion=False,
+    pretty_exceptions_enable=False,
 )
+runs_app = typer.Typer(help="Read recorded runs.", no_args_is_help=True)
+sim_app = typer.Typer(help="The tabletop simulator.", no_args_is_help=True)
+app.add_typer(runs_app, name="runs")
+app.add_typer(sim_app, name="sim")
+
+console = Console(stderr=True)
+
+
+def _fail(message: str) -> None:
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
+    raise typer.Exit(code=2)
 
 
 @app.command()
-def explore() -> None:
-    """Run an exploration (not built yet: the IVE loop is issue 6)."""
-    typer.echo("ive explore: the exploration loop is not built yet (see the IVE loop issue).")
-    raise typer.Exit(code=2)
+def explore(
+    out: Annotated[Path | None, typer.Option(help="Run directory (default: runs/<date>-<method>).")] = None,
+    steps: Annotated[int, typer.Option(help="Interaction budget: one interaction is one attempted skill.")] = 30,
+    preset: Annotated[str | None, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
+    n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
+    seed: Annotated[int, typer.Option(help="Seeds scene layouts, the agent and the tools.")] = 0,
+    agent: Annotated[
+        str,
+        typer.Option(
+            help="ive (imagine-verify-execute), random (random tool selector), or an RL baseline: sac-rnd, sac-re3 "
+            "(extra 'rl')."
+        ),
+    ] = "ive",
+    explorer: Annotated[
+        str, typer.Option(help="'auto' (VLM if --model, else symbolic), 'symbolic', 'vlm', or 'rule'.")
+    ] = "auto",
+    model: Annotated[
+        str | None,
+        typer.Option(help="Model backend spec: gpt-4o, ollama:qwen2.5vl, vllm:M@URL, llamacpp:PATH, replay:DIR."),
+    ] = None,
+    no_memory: Annotated[
+        bool, typer.Option("--no-memory", help="Ablation: no retrieval, no learned corrections.")
+    ] = False,
+    no_verifier: Annotated[bool, typer.Option("--no-verifier", help="Ablation: execute proposals unverified.")] = False,
+    max_skills: Annotated[int, typer.Option(help="N: most skills per proposal.")] = 3,
+    lookahead: Annotated[
+        int, typer.Option(help="Skills the offline symbolic explorer imagines ahead (at most N).")
+    ] = 1,
+    history: Annotated[int, typer.Option(help="h: recent transitions the Verifier sees.")] = 5,
+    tau: Annotated[float, typer.Option(help="Retrieval threshold on graph edit distance.")] = 3.0,
+    replans: Annotated[int, typer.Option(help="Replans after a Verifier NO before falling back.")] = 2,
+    episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
+    oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
+    frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,
+    pretrain_steps: Annotated[
+        int, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
+    ] = 0,
+    resume: Annotated[
+        Path | None, typer.Option(help="Continue the interrupted run in this directory (other options ignored).")
+    ] = None,
+) -> None:
+    """Explore a tabletop scene and record the run: store, frames, metrics.json and plots.
+
+    With no model configured this runs the embedded offline symbolic reasoner (no API key, no server,
+    no GPU). Interrupt with Ctrl-C at any time and continue with --resume DIR.
+    """
+    from ive.models.base import ModelError
+    from ive.runs.config import ConfigError, ExploreConfig
+    from ive.runs.explore import RunError
+    from ive.runs.explore import explore as run_explore
+    from ive.runs.explore import resume as run_resume
+    from ive.runs.store import RunStoreError
+
+    target = resume
+    try:
+        if resume is not None:
+            config = ExploreConfig.load(resume / "config.json")
+            target = resume
+        else:
+            config = ExploreConfig(
+                preset=None if preset in (None, "none") else preset,
+                n_objects=n_objects,
+                seed=seed,
+                steps=steps,
+                episode_length=episode_length,
+                agent=agent,
+                explorer=explorer,
+                model=model,
+                max_skills=max_skills,
+                lookahead=lookahead,
+                history=history,
+                tau=tau,
+                max_replans=replans,
+                use_memory=not no_memory,
+                use_verifier=not no_verifier,
+                oracle_level=oracle,
+                save_frames=frames,
+                pretrain_steps=pretrain_steps,
+            )
+            target = out or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{config.method.replace('@', '-')}"
+        _banner(config, target, resuming=resume is not None)
+        with _progress(config.steps) as update:
+            result = run_resume(target, update) if resume is not None else run_explore(config, target, update)
+    except (ConfigError, RunStoreError, ValueError) as error:
+        _fail(str(error))
+    except (RunError, ModelError) as error:
+        console.print(f"[bold red]run stopped:[/] {escape(str(error))}", highlight=False)
+        console.print(f"continue with: ive explore --resume {target}", highlight=False)
+        raise typer.Exit(code=1) from None
+    except KeyboardInterrupt:
+        console.print(f"\ninterrupted; continue with: ive explore --resume {target}")
+        raise typer.Exit(code=130) from None
+    _print_result(result)
+
+
+def _banner(config, target: Path, resuming: bool) -> None:
+    verb = "resuming" if resuming else "exploring"
+    if config.model is None:
+        brain = {
+            "ive": "[yellow]offline symbolic reasoner (no VLM)[/]",
+            "random": "random tool selector",
+        }.get(config.agent, "SAC with an intrinsic reward (no VLM)")
+    else:
+        brain = f"model [cyan]{config.model}[/]"
+    scene = config.preset or f"{config.n_objects} random objects"
+    console.print(
+        f"ive: {verb} [bold]{config.method}[/] on {scene}, {config.steps} interactions, seed {config.seed}; "
+        f"{brain}\nrun directory: {target}",
+        highlight=False,
+    )
+
+
+class _progress:
+    """A Rich progress bar fed by the library's progress callback."""
+
+    def __init__(self, total: int) -> None:
+        self.bar = Progress(
+            TextColumn("[bold]steps"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("unique graphs {task.fields[unique]}  failures {task.fields[failures]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            disable=not sys.stderr.isatty(),
+        )
+        self.task = self.bar.add_task("explore", total=total, unique=0, failures=0)
+
+    def __enter__(self):
+        self.bar.start()
+        return self.update
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.stop()
+
+    def update(self, progress) -> None:
+        self.bar.update(self.task, completed=progress.step, unique=progress.unique_graphs, failures=progress.failures)
+
+
+def _print_result(result) -> None:
+    m = result.metrics
+    console.print(
+        f"done: {m['interactions']} interactions, {m['unique_scene_graphs']} unique scene graphs, "
+        f"entropy {m['state_entropy']:.2f} nats, {m['failures']} failed skills, {m['wall_s']:.1f} s",
+        highlight=False,
+    )
+    typer.echo(f"run:     {result.out}")
+    typer.echo(f"metrics: {result.out / 'metrics.json'}")
+    for plot in result.plots:
+        typer.echo(f"plot:    {plot}")
+
+
+@app.command()
+def compare(
+    out: Annotated[
+        Path, typer.Option(help="Comparison directory; each run goes to OUT/<method>/seed<k>/. Rerun to resume.")
+    ],
+    methods: Annotated[
+        str,
+        typer.Option(
+            help="Comma-separated methods: ive, random, no-memory, no-verifier, rule, sac-rnd, sac-re3 (extra 'rl'); "
+            "ablations combine with '+'; a model backend follows '@' (ive@gpt-4o, ive@ollama:qwen2.5vl, "
+            "ive@replay:DIR)."
+        ),
+    ] = "ive,random",
+    seeds: Annotated[str, typer.Option(help="A count (3: seeds 0-2), a list (0,4,7) or a range (5-9).")] = "3",
+    steps: Annotated[int, typer.Option(help="Interactions per run (the paper: 400 for vima5, 250 for vima4).")] = 400,
+    preset: Annotated[str, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
+    workers: Annotated[int, typer.Option(help="Runs in parallel in local processes (0: one by one in this one).")] = 2,
+    ray: Annotated[
+        bool, typer.Option("--ray", help="Run the jobs as Ray tasks (extra 'ray'): local, or at --ray-address.")
+    ] = False,
+    ray_address: Annotated[
+        str | None, typer.Option(help="Ray cluster address (e.g. 'auto', ray://HOST:10001); implies --ray.")
+    ] = None,
+    frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction (for reports).")] = False,
+    episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
+    n_objects: Annotated[int, typer.Option(help="Objects in a random scene (preset 'none'), 3-8.")] = 5,
+    oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
+    pretrain_steps: Annotated[
+        int, typer.Option(help="RL baselines only: reward-free training steps before the recorded budget.")
+    ] = 0,
+    report: Annotated[bool, typer.Option(help="Write OUT/report.html when done.")] = True,
+) -> None:
+    """Run several methods over several seeds, then write a table (Markdown, CSV) and the paper's figures.
+
+    Finished runs are skipped and interrupted ones resumed, so rerunning the same command resumes a
+    comparison. A failed run is reported and leaves the others be.
+    """
+    from ive.compare import CompareError, parse_methods, parse_seeds
+    from ive.compare import compare as run_compare
+    from ive.runs.config import ConfigError
+
+    try:
+        method_list = parse_methods(methods)
+        seed_spec = parse_seeds(seeds)
+        with _JobProgress() as update:
+            result = run_compare(
+                method_list,
+                seed_spec,
+                steps,
+                preset=None if preset == "none" else preset,
+                out=out,
+                workers=workers,
+                use_ray=ray or ray_address is not None,
+                ray_address=ray_address,
+                save_frames=frames,
+                episode_length=episode_length,
+                on_progress=update,
+                options={"n_objects": n_objects, "oracle_level": oracle},
+                rl_pretrain_steps=pretrain_steps,
+            )
+    except (CompareError, ConfigError) as error:
+        _fail(str(error))
+    except KeyboardInterrupt:
+        console.print("\ninterrupted; rerun the same command to resume")
+        raise typer.Exit(code=130) from None
+    typer.echo(result.table_md.read_text())
+    for path in (result.table_md, result.table_csv, *result.figures):
+        typer.echo(f"wrote:   {path}")
+    if report:
+        from ive.report import write_report
+
+        typer.echo(f"report:  {write_report(out)}")
+    if result.failed:
+        for job in result.failed:
+            first_line = (job.error or "failed").splitlines()[0]
+            console.print(f"[bold red]failed:[/] {job.method} seed {job.seed}: {first_line}", highlight=False)
+        console.print(f"rerun to retry; details in {out / 'comparison.json'}")
+        raise typer.Exit(code=1)
+
+
+class _JobProgress:
+    """One Rich progress task per (method, seed) job, fed by `ive.compare`'s job updates."""
+
+    def __init__(self) -> None:
+        self.bar = Progress(
+            TextColumn("{task.description:<24}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[status]}"),
+            TimeElapsedColumn(),
+            console=console,
+            disable=not sys.stderr.isatty(),
+        )
+        self.tasks: dict[tuple[str, int], int] = {}
+
+    def __enter__(self):
+        self.bar.start()
+        return self.update
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.stop()
+
+    def update(self, job) -> None:
+        key = (job.method, job.seed)
+        if key not in self.tasks:
+            self.tasks[key] = self.bar.add_task(f"{job.method} seed {job.seed}", total=job.total or None, status="")
+        self.bar.update(self.tasks[key], completed=job.step, total=job.total or None, status=job.status)
+
+
+@app.command("report")
+def report_command(
+    path: Annotated[Path, typer.Argument(help="A run directory (ive explore) or a comparison one (ive compare).")],
+    runs: Annotated[bool, typer.Option(help="For a comparison, also write each run's report and link it.")] = False,
+) -> None:
+    """Write a self-contained HTML report (metrics, figures, step-by-step timeline) that opens from disk."""
+    from ive.report import ReportError, write_report
+
+    try:
+        typer.echo(str(write_report(path, runs=runs)))
+    except ReportError as error:
+        _fail(str(error))
+
+
+@runs_app.command("steps")
+def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore`.")]) -> None:
+    """Print a run's interactions as JSON lines (step, episode, graphs, poses, skills, outcomes)."""
+    from ive.runs.store import RunStore, RunStoreError
+
+    try:
+        store = RunStore.open(run_dir / "run.sqlite")
+    except RunStoreError as error:
+        _fail(str(error))
+    with store:
+        for step in store.steps():
+            record = {
+                "step": step.step,
+                "episode": step.episode,
+                "cycle": step.cycle,
+                "agent_graph": step.agent_graph,
+                "eval_graph": step.eval_graph,
+                "poses": {
+                    name: {"position": p.position, "orientation": p.orientation, "extent": p.extent}
+                    for name, p in step.poses.items()
+                },
+                "skills": [step.skill],
+                "outcomes": [step.outcome],
+                "action": step.action_key,
+            }
+            typer.echo(json.dumps(record))
+
+
+@sim_app.command("snapshot")
+def sim_snapshot(
+    out: Annotated[Path, typer.Option(help="Directory for the PNG files.")] = Path("snapshot"),
+    preset: Annotated[str, typer.Option(help="Scene preset (vima5, vima4).")] = "vima5",
+    seed: Annotated[int, typer.Option(help="Layout seed.")] = 0,
+) -> None:
+    """Save the top and front views (and the labelled grid overlay) of a scene as PNG."""
+    from ive.sim import SceneError, save_snapshot
+
+    try:
+        paths = save_snapshot(out, preset=preset, seed=seed)
+    except (SceneError, ValueError) as error:
+        _fail(str(error))
+    for path in paths:
+        typer.echo(str(path))
 
 
 @app.command()
@@ -25,3 +364,7 @@ def version() -> None:
     from ive import __version__
 
     typer.echo(__version__)
+
+
+if __name__ == "__main__":
+    app()
