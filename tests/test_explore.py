@@ -170,3 +170,19 @@ def test_bad_arguments_get_a_one_line_error(tmp_path: Path, args, message):
 def test_config_rejects_unknown_fields():
     with pytest.raises(ConfigError, match="unknown config fields: colour"):
         ExploreConfig.from_dict({"colour": "red"})
+
+
+def test_the_rule_explorer_never_stacks_an_object_onto_its_own_stack():
+    from ive.agent.baselines import RuleExplorer
+    from ive.agent.types import ExplorerContext
+
+    current = SceneGraph.parse(
+        "Nodes: a, b, c\nRelations: <a, Stacked On, b>, <b, Stacked On, c>", objects=["a", "b", "c"]
+    )
+    explorer = RuleExplorer(["a", "b", "c"])
+    for seed in range(200):
+        explorer.reseed(seed)
+        proposal = explorer.propose(ExplorerContext(current=current, observation=None))
+        assert proposal.desired is not None and proposal.skills
+        skill = proposal.skills[0]
+        assert not (skill.tool == "relation" and skill.args == ("Stacked On", "b") and skill.obj == "a")

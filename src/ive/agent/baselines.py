@@ -76,6 +76,8 @@ class RuleExplorer:
         others = [n for n in current.nodes if n != moved]
         other = others[int(self.rng.integers(len(others)))]
         change = ("stack", "near", "away")[int(self.rng.integers(3))]
+        if change == "stack" and top_of_stack(current, other) == moved:
+            change = "near"  # `moved` already tops the stack through `other`: stacking changes nothing
         desired = self.target_graph(current, moved, other, change)
         skill = self.write_skill(current, moved, other, change)
         return Proposal(desired, (skill,), f"rule: {change} {moved} / {other}")
