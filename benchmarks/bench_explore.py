@@ -34,7 +34,10 @@ def run_one(job: tuple[str, int, int, str]) -> dict:
     method, seed, steps, root = job
     config = ExploreConfig(steps=steps, seed=seed, save_frames=False, **METHODS[method])
     start = time.perf_counter()
-    result = explore(config, Path(root) / f"{method}-{seed}")
+    try:
+        result = explore(config, Path(root) / f"{method}-{seed}")
+    except Exception as error:  # one broken run must not hide the others' figures
+        return {"method": method, "seed": seed, "error": f"{type(error).__name__}: {error}"}
     m = result.metrics
     return {
         "method": method,
@@ -68,9 +71,12 @@ def main() -> None:
             results = list(pool.map(run_one, jobs))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
+    for failed in (r for r in results if "error" in r):
+        print(f"FAILED {failed['method']} seed {failed['seed']}: {failed['error']}")
+    results = [r for r in results if "error" not in r]
     print(f"vima5, {args.steps} interactions, seeds 0..{args.seeds - 1}, {args.workers} worker processes")
     print(f"{'method':<12} {'unique':>14} {'entropy':>13} {'new/inter.':>10} {'fail':>6} {'s/inter.':>9}  x random")
-    by_method = {m: [r for r in results if r["method"] == m] for m in methods}
+    by_method = {m: runs for m in methods if (runs := [r for r in results if r["method"] == m])}
     random_unique = statistics.mean(r["unique"] for r in by_method["random"]) if "random" in by_method else None
     for method, runs in by_method.items():
         unique = [r["unique"] for r in runs]
@@ -87,10 +93,9 @@ def main() -> None:
         phases = sorted({p for r in runs for p in r["phases"]})
         parts = []
         for phase in phases:
-            parts.append(f"{phase} {statistics.median(r['phases'].get(phase, 0) / r['interactions'] for r in runs):.3f}")
-        record = statistics.median(
-            r["s_per_interaction"] - sum(r["phases"].values()) / r["interactions"] for r in runs
-        )
+            seconds = statistics.median(r["phases"].get(phase, 0) / r["interactions"] for r in runs)
+            parts.append(f"{phase} {seconds:.3f}")
+        record = statistics.median(r["s_per_interaction"] - sum(r["phases"].values()) / r["interactions"] for r in runs)
         print(f"  {method:<12} " + ", ".join(parts) + f", record {record:.3f}")
 
 
