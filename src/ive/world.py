@@ -202,6 +202,18 @@ class Robot(Protocol):
     - ``pick_place(pick_xy, place_xy, rotation)``: one suction (or grasp) primitive: go above
       `pick_xy`, descend until contact, attach the topmost body touched, lift, move above `place_xy`,
       rotate the held object by `rotation` radians about z, descend until contact, release, settle.
+
+    `ive.sim.TabletopEnv` implements it in simulation. A real arm implements the same three members;
+    for a UR5e with a suction cup driven by `ur_rtde`, for example:
+
+    - ``observe()``: RGB and aligned depth from a calibrated RGB-D camera (e.g. a RealSense) above
+      the table; named masks from an open-vocabulary segmenter given ``objects``; each view a
+      `CameraView` with the intrinsics and the camera-to-workspace extrinsics from hand-eye calibration.
+    - ``pick_place``: ``RTDEControlInterface.moveL`` to a pose above `pick_xy`, ``moveUntilContact``
+      downwards, suction on with ``RTDEIOInterface.setStandardDigitalOut``, lift, ``moveL`` above
+      `place_xy`, turn the wrist by `rotation`, ``moveUntilContact``, suction off, lift. `picked`
+      comes from the vacuum sensor (a digital input) and the object's mask under the cup; `moved`,
+      `toppled` and `left_workspace` from comparing the observations before and after.
     """
 
     @property
