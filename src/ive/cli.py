@@ -68,7 +68,10 @@ def explore(
     ] = 1,
     history: Annotated[int, typer.Option(help="h: recent transitions the Verifier sees.")] = 5,
     tau: Annotated[float, typer.Option(help="Retrieval threshold on graph edit distance.")] = 3.0,
-    replans: Annotated[int, typer.Option(help="Replans after a Verifier NO before falling back.")] = 2,
+    replans: Annotated[
+        int | None,
+        typer.Option(help="Replans after a Verifier NO before falling back (default: 2 with a model, 10 offline)."),
+    ] = None,
     episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
     oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,

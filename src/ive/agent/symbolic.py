@@ -229,8 +229,8 @@ class SkillEffectModel:
 
 # --- the explorer -----------------------------------------------------------------------------
 
-Feasibility = Callable[[Skill, Observation], bool]
-"""Whether the action tools can plan a skill in an observation (a place point exists, the object is pickable)."""
+Feasibility = Callable[[Skill, Observation], str]
+"""Why the action tools cannot plan a skill in an observation (no place point, object not pickable), or ""."""
 
 
 class ToolFeasibility:
@@ -246,10 +246,11 @@ class ToolFeasibility:
         self._observation: Observation | None = None
         self._perception: Perception | None = None
 
-    def __call__(self, skill: Skill, observation: Observation) -> bool:
+    def __call__(self, skill: Skill, observation: Observation) -> str:
         if observation is not self._observation:
             self._observation, self._perception = observation, perceive(observation, self.workspace)
-        return not isinstance(self.planner(skill, self._perception), SkillOutcome)
+        plan = self.planner(skill, self._perception)
+        return f"{plan.failure}: {plan.message}" if isinstance(plan, SkillOutcome) else ""
 
 
 def candidate_skills(graph: SceneGraph, tools: ToolRegistry, rng: np.random.Generator, cells: int = 12) -> list[Skill]:
@@ -292,8 +293,8 @@ class SymbolicExplorer:
     new (in neither memory nor earlier in the plan), the i-th weighted by `discount`**i since later
     imagined graphs are less certain, plus a small bonus for each one's edit distance to its nearest
     stored graph; ties are broken by the predicted chance that every skill succeeds. First skills
-    the action tools cannot plan in the current view (`feasible`) are not proposed. Without memory
-    (the ablation), only the current graph counts as seen.
+    the Verifier rejected earlier in the step are not proposed again. Without memory (the
+    ablation), only the current graph counts as seen.
 
     The default lookahead is 1 (replan after every skill from a fresh observation): on vima5 it
     found 92 unique evaluation graphs in 100 interactions against 75 for a 3-skill lookahead that
@@ -313,7 +314,6 @@ class SymbolicExplorer:
         beam_width: int = 6,
         seed: int = 0,
         workspace: Workspace = DEFAULT_WORKSPACE,
-        feasible: Feasibility | None = None,
         discount: float = 0.3,
     ) -> None:
         self.objects = tuple(objects)
@@ -324,7 +324,6 @@ class SymbolicExplorer:
         self.lookahead = lookahead
         self.beam_width = beam_width
         self.workspace = workspace
-        self.feasible = feasible
         self.discount = discount
         self.rng = np.random.default_rng(seed)
 
@@ -335,7 +334,7 @@ class SymbolicExplorer:
     def propose(self, context: ExplorerContext) -> Proposal:
         start = Imagined.from_observation(context.current, context.observation, self.workspace)
         rejected = {tuple(str(s) for s in f.proposal.skills[:1]) for f in context.feedback}
-        plan = self._search(start, rejected, context.observation)
+        plan = self._search(start, rejected)
         if plan is None:
             return Proposal(None, (), "no skill can change the scene", ("nothing to propose",))
         reasoning = (
@@ -344,7 +343,7 @@ class SymbolicExplorer:
         )
         return Proposal(plan.states[-1], plan.skills, reasoning)
 
-    def _search(self, start: Imagined, rejected: set[tuple[str, ...]], observation: Observation) -> _Plan | None:
+    def _search(self, start: Imagined, rejected: set[tuple[str, ...]]) -> _Plan | None:
         seen = self._seen_graphs(start.graph)
         beam: list[tuple[_Plan, Imagined]] = [(_Plan((), (start.graph,), 0.0, 1.0), start)]
         best: _Plan | None = None
@@ -361,27 +360,10 @@ class SymbolicExplorer:
                 break
             order = self.rng.permutation(len(expanded))  # random tie-breaking among equal scores
             expanded = sorted((expanded[i] for i in order), key=lambda item: item[0].score, reverse=True)
-            beam = self._first_feasible(expanded, observation) if depth == 0 else expanded[: self.beam_width]
-            if not beam:
-                break
+            beam = expanded[: self.beam_width]
             if best is None or beam[0][0].score > best.score:
                 best = beam[0][0]
         return best
-
-    def _first_feasible(self, ranked: list[tuple[_Plan, Imagined]], observation: Observation) -> list:
-        """The best `beam_width` first skills that the action tools can plan in the current view.
-
-        Only the first skill can be checked: later ones act on a scene that exists only in imagination.
-        """
-        if self.feasible is None:
-            return ranked[: self.beam_width]
-        kept = []
-        for item in ranked:
-            if self.feasible(item[0].skills[0], observation):
-                kept.append(item)
-                if len(kept) == self.beam_width:
-                    break
-        return kept
 
     def _extend(self, plan: _Plan, state: Imagined, skill: Skill, seen: _Seen) -> tuple[_Plan, Imagined] | None:
         after = self.effects.predict(state, skill)
@@ -428,7 +410,9 @@ class _Seen:
 class SymbolicVerifier:
     """Verifier by physical rules and the empirical outcomes of similar transitions.
 
-    Rejects a plan when, imagining it skill by skill: an object is not the topmost of its stack
+    Rejects a plan when its first skill cannot be planned by the action tools in the current view
+    (`feasible`: no free place point, target out of reach, object covered), or when, imagining it
+    skill by skill: an object is not the topmost of its stack
     (suction only picks the topmost exposed surface); a stack would exceed `max_stack`; the same
     skill kind onto the same target failed at least `min_evidence` times at a rate above
     `max_failure_rate`. Recommends decluttering when at least half of the last h transitions failed
@@ -445,8 +429,10 @@ class SymbolicVerifier:
         min_evidence: int = 2,
         declutter_after: int = 3,
         workspace: Workspace = DEFAULT_WORKSPACE,
+        feasible: Feasibility | None = None,
     ) -> None:
         self.effects = effects
+        self.feasible = feasible
         self.max_stack = max_stack
         self.max_failure_rate = max_failure_rate
         self.min_evidence = min_evidence
@@ -460,6 +446,9 @@ class SymbolicVerifier:
             return Verdict(False, reason, declutter=True)
         if not context.proposal.skills:
             return Verdict(False, "the plan has no skills")
+        first = context.proposal.skills[0]
+        if self.feasible is not None and (why := self.feasible(first, context.observation)):
+            return Verdict(False, f"skill 1 {first}: the action tools cannot carry it out here ({why})")
         state = Imagined.from_observation(context.current, context.observation, self.workspace)
         for index, skill in enumerate(context.proposal.skills, start=1):
             problem = self._problem(state.graph, skill)

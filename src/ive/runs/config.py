@@ -20,6 +20,8 @@ EXPLORERS = ("auto", "symbolic", "vlm", "rule")
 PRESETS = ("vima5", "vima4")
 ORACLE_LEVELS = ("coarse", "fine")
 RL_AGENTS = ("sac-rnd", "sac-re3")
+VLM_REPLANS = 2
+SYMBOLIC_REPLANS = 10
 
 
 class ConfigError(ValueError):
@@ -44,7 +46,10 @@ class ExploreConfig:
             every skill, which explored best (see `ive.agent.symbolic.SymbolicExplorer`).
         history: h, transitions the Verifier sees.
         tau: retrieval threshold on graph edit distance (graphs with distance < tau are retrieved).
-        max_replans: replans after a Verifier NO before the fallback.
+        max_replans: replans after a Verifier NO before the fallback; None picks by explorer:
+            `VLM_REPLANS` for a model (each replan is a model call), `SYMBOLIC_REPLANS` offline (each
+            costs milliseconds, and the symbolic explorer learns which skills the tools refuse only
+            from the Verifier's NO).
         use_memory: False for the w/o-memory ablation.
         use_verifier: False for the w/o-verifier ablation.
         oracle_level: the evaluation oracle's relation set (`coarse`: Stacked On / Near).
@@ -64,7 +69,7 @@ class ExploreConfig:
     lookahead: int = 1
     history: int = 5
     tau: float = 3.0
-    max_replans: int = 2
+    max_replans: int | None = None
     use_memory: bool = True
     use_verifier: bool = True
     oracle_level: str = "coarse"
@@ -91,7 +96,7 @@ class ExploreConfig:
         for name in ("max_skills", "history", "lookahead"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.max_replans < 0:
+        if self.max_replans is not None and self.max_replans < 0:
             raise ConfigError(f"max_replans must be non-negative, got {self.max_replans}")
         if self.tau <= 0:
             raise ConfigError(f"tau must be positive, got {self.tau}")
@@ -111,6 +116,13 @@ class ExploreConfig:
         if self.explorer == "auto":
             return "vlm" if self.model else "symbolic"
         return self.explorer
+
+    @property
+    def replans(self) -> int:
+        """`max_replans`, or the explorer's default when it is None."""
+        if self.max_replans is not None:
+            return self.max_replans
+        return VLM_REPLANS if self.resolved_explorer == "vlm" else SYMBOLIC_REPLANS
 
     @property
     def method(self) -> str:

@@ -372,7 +372,7 @@ def build_loop(config: ExploreConfig, env: TabletopEnv, memory: Memory, out: Pat
         max_skills=config.max_skills,
         history=config.history,
         tau=config.tau,
-        max_replans=config.max_replans,
+        max_replans=config.replans,
         use_memory=config.use_memory,
         use_verifier=config.use_verifier,
     )
@@ -398,7 +398,8 @@ def build_loop(config: ExploreConfig, env: TabletopEnv, memory: Memory, out: Pat
         grid = lambda observation: grid_overlay(observation.top, env.workspace)  # noqa: E731
     else:
         describer = PerceptionDescriber(objects, env.workspace)
-        verifier = SymbolicVerifier(effects, workspace=env.workspace)
+        feasible = ToolFeasibility(tools.plan, env.workspace)
+        verifier = SymbolicVerifier(effects, workspace=env.workspace, feasible=feasible)
         grid = None
         explorer_constraint = None
     explorer_name = config.resolved_explorer
@@ -420,7 +421,6 @@ def build_loop(config: ExploreConfig, env: TabletopEnv, memory: Memory, out: Pat
             lookahead=config.lookahead,
             seed=config.seed,
             workspace=env.workspace,
-            feasible=ToolFeasibility(tools.plan, env.workspace),
         )
     return ExplorationLoop(env, describer, explorer, verifier, tools, memory, loop_config, effects, seed=config.seed)
 

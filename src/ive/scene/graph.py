@@ -258,7 +258,7 @@ class _Parser:
         relations_text = relations_match.group("body") if relations_match else ""
         # Relations may wrap onto following lines; take triples up to the next section.
         if relations_match is not None:
-            relations_text += "\n" + body[relations_match.end():]
+            relations_text += "\n" + body[relations_match.end() :]
         edges = [self.triple(fragment) for fragment in _TRIPLE.findall(relations_text)]
         for edge in edges:
             nodes.extend((edge.subject, edge.object))
@@ -285,9 +285,7 @@ class _Parser:
         subject, relation_text, obj = parts
         relation = self.relations.lookup(relation_text)
         if relation is None:
-            raise SceneGraphParseError(
-                f"unknown relation (allowed: {list(self.relations.names)})", f"<{fragment}>"
-            )
+            raise SceneGraphParseError(f"unknown relation (allowed: {list(self.relations.names)})", f"<{fragment}>")
         edge = Relation(self.name(subject), relation, self.name(obj))
         if edge.subject == edge.object:
             raise SceneGraphParseError("an object cannot be related to itself", f"<{fragment}>")
@@ -330,9 +328,14 @@ class _Parser:
 def _same_edge(a: Relation, b: Relation, relations: RelationVocabulary) -> bool:
     if a == b:
         return True
-    return a.relation == b.relation and a.relation in relations.symmetric and (a.subject, a.object) == (
-        b.object,
-        b.subject,
+    return (
+        a.relation == b.relation
+        and a.relation in relations.symmetric
+        and (a.subject, a.object)
+        == (
+            b.object,
+            b.subject,
+        )
     )
 
 
@@ -353,4 +356,3 @@ def _split_names(body: str) -> list[str]:
 def _clip(text: str, limit: int = 120) -> str:
     text = text.strip()
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
