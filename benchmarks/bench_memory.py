@@ -172,8 +172,10 @@ def main() -> None:
     sizes = [10**3, 10**4, 10**5] if args.quick else [10**3, 10**4, 10**5, 10**6]
     queries = [scene_of(codes) for codes in random_codes(5, rng)]
 
-    print(f"numpy {np.__version__}, networkx {nx.__version__}, Python {platform.python_version()}, "
-          f"{platform.machine()}, {os.cpu_count()} CPUs visible, BLAS/OMP threads = 1")
+    print(
+        f"numpy {np.__version__}, networkx {nx.__version__}, Python {platform.python_version()}, "
+        f"{platform.machine()}, {os.cpu_count()} CPUs visible, BLAS/OMP threads = 1"
+    )
     print(f"queries: 5 random 5-object scenes, tau = {TAU} (retrieve = scan + threshold + sort + rebuild results)")
     columns = ("graphs", "fill s", "retrieve ms", "scan ms", "ns/pair", "matches", "B/graph")
     print(" ".join(f"{name:>{width}}" for name, width in zip(columns, (9, 7, 12, 8, 8, 8, 8), strict=True)))
@@ -182,8 +184,10 @@ def main() -> None:
         scale, memory = measure(count, queries, rng)
         scales.append(scale)
         per_pair = 1e6 * scale.retrieve_ms / count
-        print(f"{count:>9,} {scale.fill_s:>7.2f} {scale.retrieve_ms:>12.2f} {scale.scan_ms:>8.2f} {per_pair:>8.1f} "
-              f"{scale.matches:>8.1f} {scale.bytes_per_graph:>8.1f}")
+        print(
+            f"{count:>9,} {scale.fill_s:>7.2f} {scale.retrieve_ms:>12.2f} {scale.scan_ms:>8.2f} {per_pair:>8.1f} "
+            f"{scale.matches:>8.1f} {scale.bytes_per_graph:>8.1f}"
+        )
 
     pairs = 10 if args.quick else 30
     nx_seconds, agree = compare_networkx(memory, queries, pairs, rng)
@@ -191,14 +195,20 @@ def main() -> None:
     largest = scales[-1]
     per_pair_s = largest.retrieve_ms / 1e3 / largest.graphs
     print(f"networkx.graph_edit_distance: median {1e3 * nx_seconds:.2f} ms per pair over {pairs} pairs")
-    print(f"speed-up per pair at {largest.graphs:,} graphs: {nx_seconds / per_pair_s:,.0f}x "
-          f"(networkx {1e3 * nx_seconds:.2f} ms vs memory {1e9 * per_pair_s:.1f} ns)")
+    print(
+        f"speed-up per pair at {largest.graphs:,} graphs: {nx_seconds / per_pair_s:,.0f}x "
+        f"(networkx {1e3 * nx_seconds:.2f} ms vs memory {1e9 * per_pair_s:.1f} ns)"
+    )
     with tempfile.TemporaryDirectory() as folder:
         on_disk = add_rate(os.path.join(folder, "memory.sqlite"), 2000)
-    print(f"Memory.add of a new scene: {add_rate(None, 20000):.1f} us in memory, "
-          f"{on_disk:.1f} us committed to SQLite (WAL, synchronous=NORMAL)")
-    print(f"distances identical to networkx on {pairs} pairs: {agree}; "
-          f"to edit_distance on 2000 stored graphs x {len(queries)} queries: {sample_ok}")
+    print(
+        f"Memory.add of a new scene: {add_rate(None, 20000):.1f} us in memory, "
+        f"{on_disk:.1f} us committed to SQLite (WAL, synchronous=NORMAL)"
+    )
+    print(
+        f"distances identical to networkx on {pairs} pairs: {agree}; "
+        f"to edit_distance on 2000 stored graphs x {len(queries)} queries: {sample_ok}"
+    )
     met = [
         (f"retrieve over {largest.graphs:,} < 50 ms", largest.retrieve_ms < 50),
         (">= 10,000x networkx per pair", nx_seconds / per_pair_s >= 1e4),
