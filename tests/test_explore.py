@@ -206,3 +206,14 @@ def test_the_symbolic_verifier_rejects_what_the_action_tools_cannot_plan():
         assert not verdict.approved and "cannot carry it out" in verdict.reason
         free = Skill("relation", "white heart", ("Stacked On", "green star"))
         assert verifier.verify(VerifierContext(current, observation, Proposal(None, (free,), ""), ())).approved
+
+
+def test_a_random_scene_keeps_its_objects_across_episodes(tmp_path: Path):
+    config = ExploreConfig(preset=None, n_objects=4, seed=3, steps=4, episode_length=2, save_frames=False)
+    explore(config, tmp_path / "random-scene")
+    with RunStore.open(tmp_path / "random-scene" / "run.sqlite") as store:
+        episodes = store.episodes()
+        steps = list(store.steps())
+    assert len(episodes) == 2 and episodes[0].seed != episodes[1].seed
+    names = {frozenset(e.poses) for e in episodes} | {frozenset(s.poses) for s in steps}
+    assert len(names) == 1 and len(next(iter(names))) == 4

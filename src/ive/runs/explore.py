@@ -41,6 +41,7 @@ from ive.runs.summary import write_metrics
 from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory
 from ive.sim import OracleConfig, TabletopEnv
+from ive.sim.scene import choose_objects
 from ive.tools.actions import ActionTools, SkillOutcome
 from ive.tools.skills import DEFAULT_TOOLS, parse_skills
 from ive.world import Observation, Workspace
@@ -230,9 +231,12 @@ class Recorder:
 
 
 def make_env(config: ExploreConfig) -> TabletopEnv:
+    """The run's world. Without a preset the objects are drawn once from the run seed, so every
+    episode re-lays the same objects (the agent's memory and the metrics are over one object set)."""
+    objects = None if config.preset else choose_objects(np.random.default_rng(config.seed), config.n_objects)
     return TabletopEnv(
         preset=config.preset,
-        n_objects=config.n_objects,
+        objects=objects,
         seed=episode_seed(config.seed, 0),
         oracle=OracleConfig(level=config.oracle_level),
     )
