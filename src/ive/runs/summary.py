@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,16 +20,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from ive.metrics import Interaction, state_entropy, summarize, visited_states  # noqa: E402
 from ive.runs.config import ExploreConfig  # noqa: E402
-from ive.runs.store import RunStore  # noqa: E402
+from ive.runs.store import EpisodeRecord, RunStore, StepRecord  # noqa: E402
 from ive.scene.graph import SceneGraph  # noqa: E402
 
 
-def interactions_of(store: RunStore) -> list[Interaction]:
+def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Interaction]:
     """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
-    starts = {e.episode: SceneGraph.parse(e.eval_graph) for e in store.episodes()}
+    starts = {e.episode: SceneGraph.parse(e.eval_graph) for e in episodes}
     interactions = []
     previous: tuple[int, SceneGraph] | None = None
-    for step in store.steps():
+    for step in steps:
         after = SceneGraph.parse(step.eval_graph)
         before = previous[1] if previous is not None and previous[0] == step.episode else starts[step.episode]
         interactions.append(Interaction(before, step.action_key, after, step.episode))
@@ -45,11 +46,12 @@ def entropy_curve(interactions: list[Interaction]) -> list[float]:
 
 
 def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
-    interactions = interactions_of(store)
+    steps = list(store.steps())
+    cycles = list(store.cycles())
+    interactions = interactions_of(steps, store.episodes())
     if not interactions:
         raise ValueError("the run has no interactions yet: nothing to summarise")
     summary = summarize(interactions).to_dict()
-    steps = list(store.steps())
     seen: set[SceneGraph] = set()
     episodes: set[int] = set()
     new = 0  # interactions that led to a graph never visited before (episode starts count as visited)
@@ -61,7 +63,7 @@ def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
         seen.add(interaction.next_state)
     failures = [s for s in steps if not s.succeeded]
     phases: Counter[str] = Counter()
-    for cycle in store.cycles():
+    for cycle in cycles:
         phases.update(cycle.record.get("seconds", {}))
     wall = sum(s.seconds for s in steps)
     agent_graphs = {s.agent_graph for s in steps if s.agent_graph}
@@ -77,7 +79,7 @@ def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
         "agent_unique_scene_graphs": len(agent_graphs),
         "failures": len(failures),
         "failure_kinds": dict(Counter(s.outcome.get("failure") or "unknown" for s in failures)),
-        "cycles": sum(1 for _ in store.cycles()),
+        "cycles": len(cycles),
         "wall_s": wall,
         "seconds_per_interaction": wall / len(steps),
         "seconds_by_phase": dict(phases),
@@ -94,27 +96,22 @@ def write_metrics(out: Path, config: ExploreConfig) -> tuple[dict[str, Any], lis
 
 
 def plot_growth(metrics: dict[str, Any], path: Path) -> Path:
-    curve = metrics["growth_curve"]
-    figure, axes = plt.subplots(figsize=(5, 3.2), dpi=120)
-    axes.plot(range(1, len(curve) + 1), curve, color="tab:blue", label=metrics["method"])
-    axes.set_xlabel("interactions")
-    axes.set_ylabel("unique scene graphs")
-    axes.set_title(f"Unique evaluation scene graphs ({metrics['method']}, seed {metrics['seed']})", fontsize=9)
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=8)
-    figure.tight_layout()
-    figure.savefig(path)
-    plt.close(figure)
-    return path
+    title = f"Unique evaluation scene graphs ({metrics['method']}, seed {metrics['seed']})"
+    return _plot_curve(metrics["growth_curve"], "unique scene graphs", title, "tab:blue", metrics["method"], path)
 
 
 def plot_entropy(metrics: dict[str, Any], path: Path) -> Path:
-    curve = metrics["entropy_curve"]
+    title = f"Entropy of visited evaluation graphs ({metrics['method']})"
+    return _plot_curve(metrics["entropy_curve"], "state entropy (nats)", title, "tab:orange", metrics["method"], path)
+
+
+def _plot_curve(curve: Sequence[float], ylabel: str, title: str, colour: str, label: str, path: Path) -> Path:
+    """One curve over interactions 1..n, saved as a small PNG."""
     figure, axes = plt.subplots(figsize=(5, 3.2), dpi=120)
-    axes.plot(range(1, len(curve) + 1), curve, color="tab:orange", label=metrics["method"])
+    axes.plot(range(1, len(curve) + 1), curve, color=colour, label=label)
     axes.set_xlabel("interactions")
-    axes.set_ylabel("state entropy (nats)")
-    axes.set_title(f"Entropy of visited evaluation graphs ({metrics['method']})", fontsize=9)
+    axes.set_ylabel(ylabel)
+    axes.set_title(title, fontsize=9)
     axes.grid(alpha=0.3)
     axes.legend(fontsize=8)
     figure.tight_layout()
