@@ -90,7 +90,7 @@ def test_model_calls_and_tokens_show_in_their_cycle(comparison: Path, tmp_path: 
             {"desired_graph": None, "skills": [], "reasoning": "", "problems": [], "verdict": None,
              "error": "explorer reply had no skills"}]}  # fmt: skip
         call = CallRecord(cycle=cycle, step=None, module="explorer", attempt=0, model="gpt-4o",
-                          prompt="[user] imagine a <novel> scene", image_hashes=("ab12cd34",), response="no idea",
+                          prompt="[user] imagine a <novel> scene", image_sha256=("ab12cd34",), response="no idea",
                           prompt_tokens=1234, completion_tokens=56, latency_s=1.5, cost_usd=0.0042)  # fmt: skip
         store.record_cycle(CycleRecord(cycle, store.count_steps(), record), [call])
     page = write_report(run_dir).read_text()

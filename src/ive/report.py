@@ -546,7 +546,7 @@ def _calls_entry(calls: Sequence[CallRecord]) -> str:
         detail = (
             '<details class="inner"><summary>prompt and reply</summary><div class="body"><b>prompt</b>'
             + _pre(c.prompt)
-            + (f"<i>images: {_e(', '.join(c.image_hashes))}</i>" if c.image_hashes else "")
+            + (f"<i>images: {_e(', '.join(c.image_sha256))}</i>" if c.image_sha256 else "")
             + "<b>reply</b>"
             + _pre(c.response or "(none)")
             + "</div></details>"

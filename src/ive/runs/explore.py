@@ -462,20 +462,4 @@ def outcome_record(outcome: SkillOutcome) -> dict[str, Any]:
 
 def call_record(call: ModelCall, cycle: int, step: int | None) -> CallRecord:
     """One model call as the store accounts it: prompt text, image hashes, reply, tokens, latency, cost."""
-    record = ModelCallRecord.of(call)
-    return CallRecord(
-        cycle=cycle,
-        step=step,
-        module=record.module,
-        attempt=record.attempt,
-        model=record.model,
-        prompt=record.prompt,
-        image_hashes=record.image_sha256,
-        response=record.response,
-        prompt_tokens=record.prompt_tokens,
-        completion_tokens=record.completion_tokens,
-        latency_s=record.latency_s,
-        cost_usd=record.cost_usd,
-        cached=record.cached,
-        error=record.error,
-    )
+    return CallRecord.at(ModelCallRecord.of(call), cycle, step)

@@ -18,9 +18,11 @@ from __future__ import annotations
 import json
 import sqlite3
 from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+from ive.models.accounting import ModelCallRecord
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -66,7 +68,9 @@ CREATE TABLE IF NOT EXISTS model_calls (
     latency_s REAL NOT NULL,
     cost_usd REAL,
     cached INTEGER NOT NULL,
-    error TEXT NOT NULL
+    finish_reason TEXT NOT NULL,
+    error TEXT NOT NULL,
+    problems TEXT NOT NULL
 );
 """
 
@@ -135,24 +139,19 @@ class StepRecord:
 
 
 @dataclass(frozen=True)
-class CallRecord:
-    """One model call, as accounted in the store."""
+class CallRecord(ModelCallRecord):
+    """One model call as the store keeps it: the call's record, and where in the run it was made.
 
-    cycle: int
-    step: int | None
-    module: str
-    attempt: int
-    model: str
-    prompt: str
-    image_hashes: tuple[str, ...]
-    response: str
-    prompt_tokens: int = 0
-    completion_tokens: int = 0
-    latency_s: float = 0.0
-    cost_usd: float | None = None
-    cached: bool = False
-    error: str = ""
+    `step` is None for a call of a cycle that executed nothing; `id` is the store's row id.
+    """
+
+    cycle: int = 0
+    step: int | None = None
     id: int | None = field(default=None, compare=False)
+
+    @classmethod
+    def at(cls, record: ModelCallRecord, cycle: int, step: int | None) -> CallRecord:
+        return cls(**asdict(record), cycle=cycle, step=step)
 
 
 class RunStore:
@@ -266,8 +265,8 @@ class RunStore:
     def _insert_calls(self, calls: Iterable[CallRecord]) -> None:
         self._db.executemany(
             "INSERT INTO model_calls (cycle, step, module, attempt, model, prompt, image_hashes, response, "
-            "prompt_tokens, completion_tokens, latency_s, cost_usd, cached, error) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "prompt_tokens, completion_tokens, latency_s, cost_usd, cached, finish_reason, error, problems) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             [
                 (
                     c.cycle,
@@ -276,14 +275,16 @@ class RunStore:
                     c.attempt,
                     c.model,
                     c.prompt,
-                    json.dumps(list(c.image_hashes)),
+                    json.dumps(list(c.image_sha256)),
                     c.response,
                     c.prompt_tokens,
                     c.completion_tokens,
                     c.latency_s,
                     c.cost_usd,
                     int(c.cached),
+                    c.finish_reason,
                     c.error,
+                    json.dumps(list(c.problems)),
                 )
                 for c in calls
             ],
@@ -348,13 +349,16 @@ class RunStore:
     def model_calls(self) -> Iterator[CallRecord]:
         rows = self._db.execute(
             "SELECT id, cycle, step, module, attempt, model, prompt, image_hashes, response, prompt_tokens, "
-            "completion_tokens, latency_s, cost_usd, cached, error FROM model_calls ORDER BY id"
+            "completion_tokens, latency_s, cost_usd, cached, finish_reason, error, problems "
+            "FROM model_calls ORDER BY id"
         )
         for row in rows.fetchall():
-            id_, cycle, step, module, attempt, model, prompt, hashes, response, pt, ct, latency, cost, cached, err = row
+            id_, cycle, step, module, attempt, model, prompt, hashes, response, *usage, finish, err, problems = row
+            prompt_tokens, completion_tokens, latency, cost, cached = usage
             yield CallRecord(
-                cycle, step, module, attempt, model, prompt, tuple(json.loads(hashes)), response,
-                pt, ct, latency, cost, bool(cached), err, id_,
+                module, attempt, model, prompt, tuple(json.loads(hashes)), response, prompt_tokens,
+                completion_tokens, latency, cost, bool(cached), finish, err, tuple(json.loads(problems)),
+                cycle=cycle, step=step, id=id_,
             )  # fmt: skip
 
     def call_totals(self) -> dict[str, Any]:
