@@ -210,7 +210,10 @@ def test_a_worker_that_dies_fails_only_its_own_jobs(tmp_path):
     assert killed
     outcome = {job.seed: job.status for job in result.jobs}
     failed = {seed for seed, status in outcome.items() if status == FAILED}
-    assert failed and set(outcome.values()) == {FAILED, RAN}, outcome  # the job that had not started yet ran
+    # The jobs the driver saw running fail; the others run again in a fresh pool. A job whose worker was
+    # killed before its first progress update reached the driver counts as not started: it resumes.
+    assert failed and failed != set(outcome), outcome
+    assert set(outcome.values()) <= {FAILED, RAN, RESUMED}, outcome
     for job in result.jobs:
         if job.status == FAILED:
             assert "worker process died" in job.error

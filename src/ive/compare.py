@@ -300,6 +300,8 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
                 resume(out, on_progress)
                 status = RESUMED
             else:
+                if report is not None:  # before the world is built, so the driver knows the job has started
+                    report(JobUpdate(job.method, job.seed, RUNNING, 0, total))
                 explore(config, out, on_progress)
                 status = RAN
     except Exception as exc:
