@@ -212,12 +212,15 @@ def test_empowerment_is_at_most_log_of_actions_and_of_next_states(transitions):
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4))
 @example([0.0, 1.175494351e-38, 0.0, 0.0])  # a row one ulp from one-hot is not deterministic
+@example([0.0, 1e-05, 0.0, 0.0])  # nearly identical rows: converges slowly, stops at max_iterations
 def test_blahut_arimoto_matches_a_grid_search_over_two_action_inputs(rows):
     channel = np.array([[rows[0], 1 - rows[0]], [rows[1], 1 - rows[1]]])
     capacity = channel_capacity(channel)
     w = np.linspace(0, 1, 20001)
     grid = float(mutual_information(channel, np.stack([w, 1 - w], axis=1)).max())
-    assert grid - 1e-9 <= capacity <= grid + 1e-5
+    # Both are lower bounds of the capacity: the grid misses the optimum by its spacing, and
+    # Blahut-Arimoto cut short by max_iterations is within the 1e-5 nats its docstring promises.
+    assert grid - 1e-5 <= capacity <= grid + 1e-5
 
 
 # --- a whole run ------------------------------------------------------------------------------------
