@@ -414,3 +414,10 @@ def test_restore_poses_accepts_object_poses_and_rejects_bad_input(blocks):
     with pytest.raises(SceneError, match="unknown object"):  # nothing changes when one entry is bad
         blocks.restore_poses({"red block": ((0.3, 0.3, 0.04), (0, 0, 0, 1)), "teapot": ((0, 0, 0), (0, 0, 0, 1))})
     assert blocks.object_poses()["red block"].position == poses["red block"].position
+
+
+def test_starting_the_simulator_prints_no_pybullet_banner():
+    script = "from ive.sim import TabletopEnv\nwith TabletopEnv(preset='vima4', seed=0) as env: env.reset()"
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "pybullet build time" not in done.stderr + done.stdout

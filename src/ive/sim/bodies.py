@@ -14,8 +14,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import pybullet as p
-
+from ._bullet import pybullet as p
 from .shapes import colour_rgb, piece_obj_text, shape_geometry, visual_mesh
 
 OBJECT_MASS = 0.1

@@ -20,9 +20,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
 
 from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Workspace
+
+from ._bullet import pybullet as p
 
 TABLE_RGB = (107, 92, 77)
 WORKSPACE_RGB = (158, 148, 133)

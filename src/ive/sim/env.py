@@ -40,11 +40,11 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import pybullet as p
 
 from ive.scene.graph import SceneGraph
 from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation, PickPlaceResult, Workspace
 
+from ._bullet import pybullet as p
 from .bodies import ShapeCache, create_object, create_table, set_asleep
 from .camera import CameraConfig, CameraModel, front_camera, top_camera
 from .oracle import CONTACT_TOLERANCE, TABLE, Contact, ObjectPose, OracleConfig, evaluation_graph
