@@ -10,14 +10,13 @@ where the loop's time goes. The paper (Figure 6) reports IVE about 2.8x the rand
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
-import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from _runs import Job, parse_run_args, run_pairs
+from ive.compare import Stat, format_stat
 from ive.runs.config import ExploreConfig
 from ive.runs.explore import explore
 
@@ -30,7 +29,7 @@ METHODS = {
 }
 
 
-def run_one(job: tuple[str, int, int, str]) -> dict:
+def run_one(job: Job) -> dict:
     method, seed, steps, root = job
     config = ExploreConfig(steps=steps, seed=seed, save_frames=False, **METHODS[method])
     start = time.perf_counter()
@@ -54,21 +53,9 @@ def run_one(job: tuple[str, int, int, str]) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=400)
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--json", type=Path, help="also write the per-run results here")
-    args = parser.parse_args()
-    methods = args.methods.split(",")
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        parser.error(f"unknown methods {unknown}; choose from {list(METHODS)}")
-    with tempfile.TemporaryDirectory() as root:
-        jobs = [(m, s, args.steps, root) for m in methods for s in range(args.seeds)]
-        with ProcessPoolExecutor(max_workers=args.workers) as pool:
-            results = list(pool.map(run_one, jobs))
+    args = parse_run_args(__doc__, METHODS)
+    methods = args.methods
+    results = run_pairs(run_one, args)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
     for failed in (r for r in results if "error" in r):
@@ -83,7 +70,7 @@ def main() -> None:
         entropy = [r["entropy"] for r in runs]
         ratio = f"{statistics.mean(unique) / random_unique:.2f}" if random_unique else "-"
         print(
-            f"{method:<12} {_mean_sd(unique, 1):>14} {_mean_sd(entropy, 2):>13} "
+            f"{method:<12} {format_stat(Stat.of(unique), 1):>14} {format_stat(Stat.of(entropy), 2):>13} "
             f"{statistics.mean(r['per_interaction'] for r in runs):>10.2f} "
             f"{statistics.mean(r['failures'] for r in runs):>6.1f} "
             f"{statistics.median(r['s_per_interaction'] for r in runs):>9.3f}  {ratio}"
@@ -97,11 +84,6 @@ def main() -> None:
             parts.append(f"{phase} {seconds:.3f}")
         record = statistics.median(r["s_per_interaction"] - sum(r["phases"].values()) / r["interactions"] for r in runs)
         print(f"  {method:<12} " + ", ".join(parts) + f", record {record:.3f}")
-
-
-def _mean_sd(values: list[float], digits: int) -> str:
-    sd = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.mean(values):.{digits}f} ± {sd:.{digits}f}"
 
 
 if __name__ == "__main__":

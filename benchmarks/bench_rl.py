@@ -16,15 +16,14 @@ Needs the extra `rl` (torch, stable-baselines3). Each RL run uses one torch thre
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
-import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from _runs import Job, parse_run_args, run_pairs
+from ive.compare import Stat, format_stat
 from ive.runs.config import ExploreConfig
 from ive.runs.explore import explore
 from ive.runs.store import RunStore
@@ -32,7 +31,7 @@ from ive.runs.store import RunStore
 METHODS = ("random", "sac-rnd", "sac-re3")
 
 
-def run_one(job: tuple[str, int, int, str]) -> dict:
+def run_one(job: Job) -> dict:
     method, seed, steps, root = job
     config = ExploreConfig(agent=method, steps=steps, seed=seed, save_frames=False)
     out = Path(root) / f"{method}-{seed}"
@@ -55,32 +54,14 @@ def run_one(job: tuple[str, int, int, str]) -> dict:
     }
 
 
-def _mean_sd(values: list[float], digits: int) -> str:
-    mean = statistics.mean(values)
-    sd = statistics.stdev(values) if len(values) > 1 else 0.0
-    return f"{mean:.{digits}f} +- {sd:.{digits}f}"
-
-
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=400)
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--json", type=Path, help="also write the per-run results here")
-    args = parser.parse_args()
-    methods = args.methods.split(",")
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        parser.error(f"unknown methods {unknown}; choose from {list(METHODS)}")
+    args = parse_run_args(__doc__, METHODS)
+    methods = args.methods
     if any(m != "random" for m in methods):
         import ive.rl.session  # noqa: F401  (imported before the workers fork: they all run this code)
     load_before = os.getloadavg()
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory() as root:
-        jobs = [(m, s, args.steps, root) for m in methods for s in range(args.seeds)]
-        with ProcessPoolExecutor(max_workers=args.workers) as pool:
-            results = list(pool.map(run_one, jobs))
+    results = run_pairs(run_one, args)
     total = time.perf_counter() - start
     load_after = os.getloadavg()
     if args.json:
@@ -101,8 +82,8 @@ def main() -> None:
         env_rate = f"{statistics.mean(s['env_steps_per_s'] for s in rl):.2f}" if rl else "-"
         grad_rate = f"{statistics.mean(s['gradient_steps_per_s'] for s in rl):.2f}" if rl else "-"
         print(
-            f"{method:<9} {_mean_sd(unique, 1):>14} {_mean_sd(entropy, 2):>13} {per:>10.3f} {secs:>7.0f} "
-            f"{env_rate:>9} {grad_rate:>10}"
+            f"{method:<9} {format_stat(Stat.of(unique), 1):>14} {format_stat(Stat.of(entropy), 2):>13} "
+            f"{per:>10.3f} {secs:>7.0f} {env_rate:>9} {grad_rate:>10}"
         )
     for method in methods:
         rl = [r["rl"] for r in results if r["method"] == method and r["rl"]]
