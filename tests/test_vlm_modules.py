@@ -23,8 +23,11 @@ from ive.agent import (
     VLMExplorer,
     VLMVerifier,
 )
+from ive.agent.loop import ExplorationLoop, LoopConfig
 from ive.models.base import ChatRequest, Completion, ModelError, Usage
 from ive.scene import NEAR, STACKED_ON, SceneGraph
+from ive.scene.memory import Memory
+from ive.tools.actions import ActionTools
 from ive.tools.skills import ARRANGE_TOOL, RELATION_TOOL, Skill, ToolRegistry
 from ive.world import CameraView, Observation
 
@@ -299,3 +302,54 @@ def test_sampling_settings_reach_every_request():
     model = ScriptedModel(["?", GRAPH_REPLY])
     VLMDescriber(model, OBJECTS, temperature=0.7, max_tokens=300, grammar="root ::= x").describe(OBSERVATION)
     assert {(r.temperature, r.max_tokens, r.grammar) for r in model.requests} == {(0.7, 300, "root ::= x")}
+
+
+# --- the modules in the loop ------------------------------------------------------------------------
+
+
+@dataclass
+class StillRobot:
+    """A `Robot` that only observes: enough for a cycle that executes nothing."""
+
+    objects: tuple[str, ...] = tuple(OBJECTS)
+
+    def observe(self) -> Observation:
+        return OBSERVATION
+
+    def pick_place(self, pick_xy, place_xy, rotation=0.0):
+        raise AssertionError("a cycle with budget 0 executes nothing")
+
+
+@pytest.mark.parametrize(
+    ("replies", "calls", "source"),
+    [
+        (
+            [GRAPH_REPLY, EXPLORER_REPLY, "hmm", "hmm"],
+            [("describer", 1), ("explorer", 1), ("verifier", 1), ("verifier", 2)],
+            "fallback:arrange",
+        ),
+        (
+            [GRAPH_REPLY, "nothing to do", "nothing to do"],
+            [("describer", 1), ("explorer", 1), ("explorer", 2)],
+            "failed:arrange",
+        ),
+    ],
+    ids=["verifier-fails", "explorer-fails"],
+)
+def test_the_loop_records_each_call_of_a_failing_module_once(replies, calls, source):
+    model = ScriptedModel(list(replies))
+    robot = StillRobot()
+    loop = ExplorationLoop(
+        robot,
+        VLMDescriber(model, OBJECTS),
+        VLMExplorer(model, OBJECTS, max_reasks=1),
+        VLMVerifier(model, OBJECTS, max_reasks=1),
+        ActionTools(robot),
+        Memory(),
+        LoopConfig(max_replans=0),
+    )
+    plan = loop.cycle(0, lambda interaction, plan: None)
+    assert plan.source == source
+    assert not model.replies
+    assert [call.request for call in plan.calls] == model.requests
+    assert [(call.module, call.attempt) for call in plan.calls] == calls

@@ -289,7 +289,8 @@ class ExplorationLoop:
         except ModuleFailed as failure:
             self._collect(failure.calls)
             verdict = Verdict(False, f"verifier failed: {failure}")
-        self._collect_from(self.verifier)
+        else:
+            self._collect_from(self.verifier)
         return Attempt(proposal, verdict)
 
     def _plan(self, current, retrieved, attempts, skills, source) -> CyclePlan:
