@@ -1,20 +1,20 @@
 """What the RL agents see and do: a small top-view image, and one pick-place as a normalised vector.
 
 No torch here. The mapping of actions is the one of `ive.sim.TabletopGymEnv` (pick xy, place xy,
-optional rotation, each in [-1, 1], scaled to the workspace and to [-pi, pi]); it is repeated here
-because the RL session acts in the run's own `TabletopEnv` (both cameras, the run's oracle) rather
-than in the one `TabletopGymEnv` builds.
+optional rotation, each in [-1, 1], scaled to the workspace and to [-pi, pi]): its module's
+`action_box` and `scale_action`, applied here to the run's own `TabletopEnv` (both cameras, the run's
+oracle) rather than to the one `TabletopGymEnv` builds.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
+from ive.sim.gym_env import action_box, scale_action
 from ive.world import Workspace
 
 
@@ -39,7 +39,7 @@ class PickPlaceCommand:
 
 
 def action_space(rotation: bool) -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, shape=(5 if rotation else 4,), dtype=np.float32)
+    return action_box(rotation)
 
 
 def observation_space(image_size: tuple[int, int]) -> spaces.Box:
@@ -49,18 +49,7 @@ def observation_space(image_size: tuple[int, int]) -> spaces.Box:
 
 def to_command(action: np.ndarray, workspace: Workspace, rotation: bool) -> PickPlaceCommand:
     """Scale a normalised action (clipped to [-1, 1]) to the workspace."""
-    a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
-    expected = 5 if rotation else 4
-    if a.shape != (expected,):
-        raise ValueError(f"expected an action of shape ({expected},), got {a.shape}")
-
-    def scale(u: float, lo: float, hi: float) -> float:
-        return lo + (float(u) + 1.0) / 2.0 * (hi - lo)
-
-    ws = workspace
-    pick = (scale(a[0], ws.x_min, ws.x_max), scale(a[1], ws.y_min, ws.y_max))
-    place = (scale(a[2], ws.x_min, ws.x_max), scale(a[3], ws.y_min, ws.y_max))
-    return PickPlaceCommand(pick, place, float(a[4]) * math.pi if rotation else 0.0)
+    return PickPlaceCommand(*scale_action(action, workspace, rotation))
 
 
 def top_view(rgb: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:

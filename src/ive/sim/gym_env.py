@@ -5,6 +5,9 @@ Action: ``[pick_x, pick_y, place_x, place_y(, rotation)]`` in [-1, 1], scaled to
 image, (H, W, 3) uint8. Reward: always 0 (exploration baselines add their own intrinsic reward).
 Episodes never terminate; they are truncated after `max_episode_steps` if given. `info` carries the
 primitive's outcome. This module knows nothing of agents or of the oracle.
+
+`action_box` and `scale_action` are that action mapping on its own, so that the RL session, which
+acts in the run's own `TabletopEnv` rather than in one this wrapper builds, maps actions the same way.
 """
 
 from __future__ import annotations
@@ -16,8 +19,39 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ive.world import Workspace
+
 from .camera import top_camera
 from .env import DEFAULT_PHYSICS, PhysicsConfig, TabletopEnv
+
+Point = tuple[float, float]
+
+
+def action_box(rotation: bool) -> spaces.Box:
+    """The normalised action space: ``[pick_x, pick_y, place_x, place_y(, rotation)]`` in [-1, 1]."""
+    return spaces.Box(-1.0, 1.0, shape=(5 if rotation else 4,), dtype=np.float32)
+
+
+def scale_action(action: np.ndarray, workspace: Workspace, rotation: bool) -> tuple[Point, Point, float]:
+    """(pick_xy, place_xy, rotation) of a normalised action, clipped to [-1, 1] and scaled to the
+    workspace and to [-pi, pi] rad (0 without `rotation`); ValueError if its shape is not `action_box`'s."""
+    a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+    expected = (5 if rotation else 4,)
+    if a.shape != expected:
+        raise ValueError(f"expected an action of shape {expected}, got {a.shape}")
+    pick, place = _points(a, workspace)
+    return pick, place, float(a[4]) * math.pi if rotation else 0.0
+
+
+def _points(action: np.ndarray, ws: Workspace) -> tuple[Point, Point]:
+    """Workspace (pick_xy, place_xy) of the first four entries of a normalised action (no clipping)."""
+
+    def scale(u: float, lo: float, hi: float) -> float:
+        return lo + (float(u) + 1.0) / 2.0 * (hi - lo)
+
+    pick = (scale(action[0], ws.x_min, ws.x_max), scale(action[1], ws.y_min, ws.y_max))
+    place = (scale(action[2], ws.x_min, ws.x_max), scale(action[3], ws.y_min, ws.y_max))
+    return pick, place
 
 
 class TabletopGymEnv(gym.Env):
@@ -43,7 +77,7 @@ class TabletopGymEnv(gym.Env):
         )
         self.rotation = rotation
         self.max_episode_steps = max_episode_steps
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(5 if rotation else 4,), dtype=np.float32)
+        self.action_space = action_box(rotation)
         self.observation_space = spaces.Box(0, 255, shape=(*image_size, 3), dtype=np.uint8)
         self._steps = 0
 
@@ -55,11 +89,7 @@ class TabletopGymEnv(gym.Env):
         return self._image(), {"scene_seed": scene_seed}
 
     def step(self, action: np.ndarray):
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
-        if action.shape != self.action_space.shape:
-            raise ValueError(f"expected an action of shape {self.action_space.shape}, got {action.shape}")
-        pick, place = self.action_to_points(action)
-        rotation = float(action[4]) * math.pi if self.rotation else 0.0
+        pick, place, rotation = scale_action(action, self.sim.workspace, self.rotation)
         result = self.sim.pick_place(pick, place, rotation)
         self._steps += 1
         truncated = self.max_episode_steps is not None and self._steps >= self.max_episode_steps
@@ -71,16 +101,9 @@ class TabletopGymEnv(gym.Env):
         }
         return self._image(), 0.0, False, truncated, info
 
-    def action_to_points(self, action: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
+    def action_to_points(self, action: np.ndarray) -> tuple[Point, Point]:
         """Workspace (pick_xy, place_xy) of a normalised action."""
-        ws = self.sim.workspace
-
-        def scale(u: float, lo: float, hi: float) -> float:
-            return lo + (float(u) + 1.0) / 2.0 * (hi - lo)
-
-        pick = (scale(action[0], ws.x_min, ws.x_max), scale(action[1], ws.y_min, ws.y_max))
-        place = (scale(action[2], ws.x_min, ws.x_max), scale(action[3], ws.y_min, ws.y_max))
-        return pick, place
+        return _points(action, self.sim.workspace)
 
     def render(self) -> np.ndarray | None:
         return self._image() if self.render_mode == "rgb_array" else None
