@@ -185,7 +185,6 @@ class ExplorationLoop:
         memory: Memory,
         config: LoopConfig = LoopConfig(),
         effects: SkillEffectModel | None = None,
-        grid_image: Callable[[Observation], np.ndarray] | None = None,
         seed: int = 0,
     ) -> None:
         self.robot = robot
@@ -196,7 +195,6 @@ class ExplorationLoop:
         self.memory = memory
         self.config = config
         self.effects = effects
-        self.grid_image = grid_image
         self.seed = seed
         self.history = _History(deque(maxlen=config.history), deque(maxlen=config.history))
         self._current: SceneGraph | None = None
@@ -271,7 +269,6 @@ class ExplorationLoop:
             retrieved=tuple((r.graph, float(r.distance)) for r in retrieved),
             action_history=tuple(self.history.actions),
             feedback=tuple(feedback),
-            grid_image=self.grid_image(observation) if self.grid_image else None,
         )
         try:
             proposal = self.explorer.propose(context)
