@@ -29,7 +29,7 @@ from ive.perception import (
 )
 from ive.perception.masks import _hull, _row_extremes, clearance, dilate, erode, fill_convex
 from ive.scene.graph import NEAR, STACKED_ON, Relation
-from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation
+from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation, Workspace
 
 H, W, HEIGHT = 128, 256, 10.0
 F = H * HEIGHT / 0.5  # 0.5 m of x over 128 rows, like the simulator's top camera
@@ -125,6 +125,19 @@ def test_an_object_showing_only_a_sliver_has_no_room_for_the_suction_cup():
     strip = perceive(render({"base": (0.40, 0.56, 0.0, 0.16, 0.03), "top": (0.40, 0.53, 0.0, 0.16, 0.07)}))
     base = strip.geometry("base")
     assert base.pickable and 0.53 < base.pick_point[0] < 0.56  # on the 3 cm strip left uncovered
+
+
+def test_perceiving_the_same_observation_again_reuses_its_perception():
+    obs = render({"block": BLOCK})
+    first = perceive(obs)
+    assert perceive(obs) is first
+    assert perceive(obs, DEFAULT_WORKSPACE, "top") is first
+    narrow = Workspace(x_min=0.3, x_max=0.7)
+    assert perceive(obs, narrow) is not first and perceive(obs, narrow) is perceive(obs, narrow)
+    assert perceive(obs, narrow).in_workspace.sum() < first.in_workspace.sum()
+    again = render({"block": BLOCK})  # the same scene, observed anew: measured anew
+    assert perceive(again) is not first
+    assert perceive(again).geometry("block").pixel_count == first.geometry("block").pixel_count
 
 
 # --- the agent's relations ----------------------------------------------------------------------------

@@ -237,19 +237,15 @@ class ToolFeasibility:
     """`Feasibility` from the action tools' own planner: a dry run that moves nothing.
 
     The tools plan from the same perception the real robot would use, so this is knowledge the agent
-    has, not ground truth. Perception is computed once per observation.
+    has, not ground truth. Perception is computed once per observation (`perceive` memoises it).
     """
 
     def __init__(self, planner: Callable[[Skill, Perception], object], workspace: Workspace = DEFAULT_WORKSPACE):
         self.planner = planner
         self.workspace = workspace
-        self._observation: Observation | None = None
-        self._perception: Perception | None = None
 
     def __call__(self, skill: Skill, observation: Observation) -> str:
-        if observation is not self._observation:
-            self._observation, self._perception = observation, perceive(observation, self.workspace)
-        plan = self.planner(skill, self._perception)
+        plan = self.planner(skill, perceive(observation, self.workspace))
         return f"{plan.failure}: {plan.message}" if isinstance(plan, SkillOutcome) else ""
 
 

@@ -20,6 +20,7 @@ Definitions (top view, workspace frame):
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -135,8 +136,28 @@ class Perception:
         return int(np.clip(np.round(rows[0]), 0, h - 1)), int(np.clip(np.round(cols[0]), 0, w - 1))
 
 
+_PERCEIVED: weakref.WeakKeyDictionary[Observation, dict[tuple[Workspace, str], Perception]] = (
+    weakref.WeakKeyDictionary()
+)
+"""Memo of `perceive`: per observation (by identity, held weakly), its perceptions by (workspace, view)."""
+
+
 def perceive(observation: Observation, workspace: Workspace = DEFAULT_WORKSPACE, view: str = "top") -> Perception:
-    """Measure every named object of `observation` from one camera view (default: the top camera)."""
+    """Measure every named object of `observation` from one camera view (default: the top camera).
+
+    Memoised: the same observation object, measured in an equal workspace from the same view, gives
+    the same `Perception` object back (the agent, its verifier and the action tools all perceive each
+    observation), so treat a perception and its arrays as read-only. The memo lives as long as the
+    observation does.
+    """
+    perceived = _PERCEIVED.setdefault(observation, {})
+    key = (workspace, view)
+    if key not in perceived:
+        perceived[key] = _measure(observation, workspace, view)
+    return perceived[key]
+
+
+def _measure(observation: Observation, workspace: Workspace, view: str) -> Perception:
     camera = observation.view(view)
     h, w = camera.shape
     rows, cols = np.mgrid[0:h, 0:w]
