@@ -82,6 +82,10 @@ class ModuleCall(Protocol):
     def problems(self) -> tuple[str, ...]: ...
 
 
+_NO_COMPLETION = Completion(text="", model="")
+"""What a call that raised before answering is recorded as: no model, no reply, nothing spent."""
+
+
 @dataclass(frozen=True)
 class ModelCallRecord:
     """One model call as a run store keeps it: plain values only (``to_dict`` is JSON-ready).
@@ -119,21 +123,20 @@ class ModelCallRecord:
     @classmethod
     def of(cls, call: ModuleCall) -> ModelCallRecord:
         """The record of one module call (an `ive.agent.types.ModelCall`)."""
-        completion = call.completion
-        usage = completion.usage if completion is not None else Usage()
+        completion = call.completion if call.completion is not None else _NO_COMPLETION
         return cls(
             module=call.module,
             attempt=call.attempt,
-            model=completion.model if completion is not None else "",
+            model=completion.model,
             prompt=messages_text(call.request.messages),
             image_sha256=tuple(image.sha256 for message in call.request.messages for image in message.images),
-            response=completion.text if completion is not None else "",
-            prompt_tokens=usage.prompt_tokens,
-            completion_tokens=usage.completion_tokens,
-            latency_s=completion.latency_s if completion is not None else 0.0,
-            cost_usd=completion.cost_usd if completion is not None else None,
-            cached=completion.cached if completion is not None else False,
-            finish_reason=completion.finish_reason if completion is not None else "",
+            response=completion.text,
+            prompt_tokens=completion.usage.prompt_tokens,
+            completion_tokens=completion.usage.completion_tokens,
+            latency_s=completion.latency_s,
+            cost_usd=completion.cost_usd,
+            cached=completion.cached,
+            finish_reason=completion.finish_reason,
             error=call.error,
             problems=tuple(call.problems),
         )
