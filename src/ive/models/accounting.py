@@ -222,14 +222,12 @@ class CallLog:
         self._subscribers: list[Subscriber] = []
         self._totals: dict[str, CallTotals] = {}
         self._overall = CallTotals()
-        self._count = 0
         self._lock = threading.Lock()
 
     def __call__(self, call: ModuleCall | ModelCallRecord) -> ModelCallRecord:
         """Record one call; returns its `ModelCallRecord`."""
         record = call if isinstance(call, ModelCallRecord) else ModelCallRecord.of(call)
         with self._lock:
-            self._count += 1
             if self._keep:
                 self._records.append(record)
             self._totals[record.module] = self._totals.get(record.module, CallTotals()).add(record)
@@ -269,4 +267,4 @@ class CallLog:
 
     def __len__(self) -> int:
         with self._lock:
-            return self._count
+            return self._overall.calls
