@@ -28,7 +28,7 @@ import pytest
 from PIL import Image
 
 from ive.compare import compare
-from ive.report import REPORT_FILE, ReportError, write_report
+from ive.report import REPORT_FILE, ReportError, comparison_page, write_report
 from ive.runs.config import ExploreConfig
 from ive.runs.explore import explore
 from ive.runs.store import CallRecord, CycleRecord, RunStore
@@ -55,6 +55,20 @@ def test_a_comparison_report_is_one_self_contained_file(comparison: Path):
     for method in ("ive", "random"):
         for seed in (0, 1):
             assert (comparison / method / f"seed{seed}" / REPORT_FILE).is_file()
+
+
+def test_a_comparison_report_reads_each_runs_metrics_once(comparison: Path, monkeypatch: pytest.MonkeyPatch):
+    reads: list[Path] = []
+    read_text = Path.read_text
+
+    def counting(self: Path, *args, **kwargs) -> str:
+        if self.name == "metrics.json":
+            reads.append(self.parent)
+        return read_text(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "read_text", counting)
+    comparison_page(comparison)
+    assert sorted(reads) == sorted(comparison / m / f"seed{s}" for m in ("ive", "random") for s in (0, 1))
 
 
 def test_a_run_report_has_a_timeline_entry_for_every_cycle_and_interaction(comparison: Path):

@@ -735,15 +735,31 @@ def summarize_comparison(out: Path) -> tuple[Comparison, list[MethodSummary]]:
 
 def summarize_runs(runs: Sequence[tuple[str, int, Path]], methods: Sequence[str]) -> list[MethodSummary]:
     """Aggregate the finished runs (those with metrics.json) of each method over its seeds."""
-    by_method: dict[str, list[tuple[int, dict[str, Any]]]] = {m: [] for m in methods}
-    for method, seed, run_dir in runs:
+    return summarize_metrics(runs, load_run_metrics(runs), methods)
+
+
+def load_run_metrics(runs: Iterable[tuple[str, int, Path]]) -> dict[Path, dict[str, Any]]:
+    """Each run's metrics.json by run directory; runs without a file, or with an unreadable one, are left out."""
+    loaded: dict[Path, dict[str, Any]] = {}
+    for _, _, run_dir in runs:
         metrics_path = Path(run_dir) / METRICS_FILE
         if not metrics_path.is_file():
             continue
         try:
-            by_method.setdefault(method, []).append((seed, json.loads(metrics_path.read_text())))
+            loaded[Path(run_dir)] = json.loads(metrics_path.read_text())
         except json.JSONDecodeError:
             continue
+    return loaded
+
+
+def summarize_metrics(
+    runs: Sequence[tuple[str, int, Path]], metrics: Mapping[Path, Mapping[str, Any]], methods: Sequence[str]
+) -> list[MethodSummary]:
+    """`summarize_runs` from metrics already read (`load_run_metrics`): runs missing from `metrics` are unfinished."""
+    by_method: dict[str, list[tuple[int, Mapping[str, Any]]]] = {m: [] for m in methods}
+    for method, seed, run_dir in runs:
+        if Path(run_dir) in metrics:
+            by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)]))
     base: dict[str, tuple[list[int], dict[str, Stat], dict[str, Stat], list, list]] = {}
     for method, records in by_method.items():
         records.sort(key=lambda item: item[0])

@@ -38,8 +38,10 @@ from ive.compare import (
     format_cost,
     format_ratio,
     format_stat,
+    load_comparison,
+    load_run_metrics,
     references_of,
-    summarize_comparison,
+    summarize_metrics,
 )
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.explore import CONFIG_FILE, STORE_FILE
@@ -576,9 +578,11 @@ def _calls_entry(calls: Sequence[CallRecord]) -> str:
 def comparison_page(out: Path, runs: bool = False) -> str:
     """The HTML report of the comparison directory `out` (and, with `runs`, each run's report)."""
     try:
-        comparison, summaries = summarize_comparison(Path(out))
+        comparison = load_comparison(Path(out))
     except CompareError as error:
         raise ReportError(str(error)) from None
+    metrics = load_run_metrics(comparison.run_dirs())  # read once: for the tables and for the runs
+    summaries = summarize_metrics(comparison.run_dirs(), metrics, comparison.methods)
     if runs:
         for _, _, run_dir in comparison.run_dirs():
             if (run_dir / STORE_FILE).is_file():
@@ -593,7 +597,7 @@ def comparison_page(out: Path, runs: bool = False) -> str:
     ]
     body += _comparison_figures(comparison.out)
     body += _comparison_tables(summaries)
-    body += _jobs_table(comparison)
+    body += _jobs_table(comparison, metrics)
     return _page("ive comparison report", body)
 
 
@@ -646,11 +650,11 @@ def _comparison_tables(summaries: Sequence[MethodSummary]) -> list[str]:
     return parts
 
 
-def _jobs_table(comparison: Comparison) -> list[str]:
+def _jobs_table(comparison: Comparison, run_metrics: Mapping[Path, Mapping[str, Any]]) -> list[str]:
     rows = []
     for job in comparison.jobs:
         run_dir = comparison.out / job["dir"]
-        metrics = _read_metrics(run_dir)
+        metrics = run_metrics.get(run_dir, {})
         link = (
             _Raw(f'<a href="{_e(Path(job["dir"]) / REPORT_FILE)}">report</a>')
             if (run_dir / REPORT_FILE).is_file()
@@ -682,10 +686,3 @@ def _jobs_table(comparison: Comparison) -> list[str]:
         f'<p class="sub">Each (method, seed) is its own run directory.{_e(note)}</p>',
         _table(headers, rows, (False, True, False, True, True, True, True)),
     ]
-
-
-def _read_metrics(run_dir: Path) -> dict[str, Any]:
-    try:
-        return json.loads((run_dir / "metrics.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return {}
