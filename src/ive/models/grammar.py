@@ -12,6 +12,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 from ive.scene.graph import DEFAULT_RELATIONS
+from ive.world import Workspace
 
 OBJECT = "object"
 """A skill argument slot that takes an object name; later object slots differ from the first."""
@@ -22,7 +23,7 @@ NUMBER = "number"
 PLACEMENT_RELATIONS = ("In Front Of", "Behind", "To The Left Of", "To The Right Of", "Stacked On")
 """The paper's relations for ``move(obj_a, RELATION, obj_b)`` (Appendix, Action Types)."""
 
-GRID_CELLS = tuple(f"{row}{col}" for row in "ABCDE" for col in range(1, 11))
+GRID_CELLS = Workspace.cells()
 """The paper's grid cells A1..E10 for ``move(obj_a, GRID_ID)``."""
 
 
@@ -192,14 +193,13 @@ def _skill_form(spec: object) -> SkillForm:
 def _slot_of(param: object) -> str | tuple[str, ...]:
     """The grammar slot of one `ive.tools` parameter (imported here only: the coupling stays thin)."""
     from ive.tools.skills import CellParam, ChoiceParam, NumberParam, ObjectParam
-    from ive.world import GRID_COLUMNS, GRID_ROWS
 
     if isinstance(param, ObjectParam):
         return OBJECT
     if isinstance(param, ChoiceParam):
         return tuple(param.choices)
     if isinstance(param, CellParam):
-        return tuple(f"{row}{col}" for row in GRID_ROWS for col in range(1, GRID_COLUMNS + 1))
+        return GRID_CELLS
     if isinstance(param, NumberParam):
         return NUMBER
     raise TypeError(f"no grammar for skill parameter {param!r}")
