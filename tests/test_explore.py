@@ -66,6 +66,13 @@ def test_every_interaction_records_graphs_poses_skills_and_the_plan(short_run: P
     assert first["source"] in ("approved", "fallback:arrange", "declutter")
 
 
+def test_the_store_reads_one_interaction_by_its_number(short_run: Path):
+    with RunStore.open(short_run / "run.sqlite") as store:
+        steps = list(store.steps())
+        assert [store.step(s.step) for s in steps] == steps
+        assert store.step(len(steps)) is None and store.step(-1) is None
+
+
 def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):
     result = runner.invoke(app, ["runs", "steps", str(short_run)])
     assert result.exit_code == 0, result.output

@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 from ive.runs.config import ExploreConfig
-from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env
+from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env, put_world_back, set_poses
 from ive.runs.store import PoseRecord, RunStore
 
 from .settings import RLSettings, require_rl
@@ -274,14 +274,22 @@ class RLSession:
         previous = next((s for s in steps if s.step == start - 1), None)
         size = self.settings.image_size
         layout = None
+        carried: np.ndarray | None = None  # `previous.poses` rendered, since the last reset of the layout
         for step in lost:
             action = step.outcome.get("action")
             if step.episode != layout:
                 self.env.reset(episodes[step.episode].seed)  # the episode's objects (random scenes differ)
                 layout = step.episode
+                carried = None
             same_episode = previous is not None and previous.episode == step.episode
-            obs = self._render(previous.poses if same_episode else episodes[step.episode].poses, size)
+            if not same_episode:
+                obs = self._render(episodes[step.episode].poses, size)
+            elif carried is not None:
+                obs = carried  # the same poses in the same layout render the same image
+            else:
+                obs = self._render(previous.poses, size)
             next_obs = self._render(step.poses, size)
+            carried = next_obs
             previous = step
             if action is None:
                 continue
@@ -297,7 +305,7 @@ class RLSession:
         log.info("put %d interactions recorded after the checkpoint back into the replay buffer", len(lost))
 
     def _render(self, poses: dict[str, PoseRecord], size: tuple[int, int]) -> np.ndarray:
-        self.env.restore_poses({name: (p.position, p.orientation) for name, p in poses.items()})
+        set_poses(self.env, poses)
         return top_view(self.env.observe().top.rgb, size)
 
     # --- running ---------------------------------------------------------------------------------
@@ -342,14 +350,10 @@ class RLSession:
 
     def _put_world_back(self, done: int) -> None:
         """Mid-episode after a resume: the episode's layout, then the poses the last interaction left."""
-        last = None
-        for step in self.store.steps():
-            if step.step == done - 1:
-                last = step
+        last = self.store.step(done - 1)
         if last is None:
             raise RuntimeError(f"the store has {done} interactions but no step {done - 1}")
-        self.env.reset(episode_seed(self.config.seed, last.episode))
-        self.env.restore_poses({name: (p.position, p.orientation) for name, p in last.poses.items()})
+        put_world_back(self.env, self.config.seed, last.episode, last.poses)
 
     def _step(self, action: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, float, bool, dict[str, Any]]:
         """One interaction: act, observe, reward, record (in the budget); returns obs, reward, truncated, info."""

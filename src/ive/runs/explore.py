@@ -14,7 +14,7 @@ seeds (explorer and tools reseeded from `(seed, step)`) keep a resumed run repro
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -142,6 +142,17 @@ def poses_of(env: TabletopEnv) -> dict[str, PoseRecord]:
         extent = tuple(float(hi - lo) for lo, hi in zip(pose.extent_min, pose.extent_max, strict=True))
         poses[name] = PoseRecord(tuple(map(float, pose.position)), tuple(map(float, pose.orientation)), extent)
     return poses
+
+
+def set_poses(env: TabletopEnv, poses: Mapping[str, PoseRecord]) -> None:
+    """Put the objects at poses the store recorded (`TabletopEnv.restore_poses`: at rest, nothing simulated)."""
+    env.restore_poses({name: (p.position, p.orientation) for name, p in poses.items()})
+
+
+def put_world_back(env: TabletopEnv, seed: int, episode: int, poses: Mapping[str, PoseRecord]) -> None:
+    """After a resume, mid-episode: the episode's layout (`episode_seed(seed, episode)`), then `poses`."""
+    env.reset(episode_seed(seed, episode))
+    set_poses(env, poses)
 
 
 class Recorder:
@@ -285,8 +296,7 @@ class _Session:
         done = len(steps)
         if done and done % self.config.episode_length:
             episode = (done - 1) // self.config.episode_length
-            self.env.reset(episode_seed(self.config.seed, episode))
-            self.env.restore_poses({name: (p.position, p.orientation) for name, p in steps[-1].poses.items()})
+            put_world_back(self.env, self.config.seed, episode, steps[-1].poses)
             self.loop.forget_scene()
 
     # --- running -------------------------------------------------------------------------------

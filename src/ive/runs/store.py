@@ -317,26 +317,13 @@ class RunStore:
         return self._db.execute("SELECT COALESCE(MAX(cycle) + 1, 0) FROM cycles").fetchone()[0]
 
     def steps(self) -> Iterator[StepRecord]:
-        rows = self._db.execute(
-            "SELECT step, episode, cycle, skill, succeeded, outcome, agent_before, agent_graph, eval_graph, poses, "
-            "action_key, seconds FROM steps ORDER BY step"
-        )
-        for row in rows.fetchall():
-            step, episode, cycle, skill, succeeded, outcome, before, agent, evaluation, poses, key, seconds = row
-            yield StepRecord(
-                step,
-                episode,
-                cycle,
-                skill,
-                bool(succeeded),
-                json.loads(outcome),
-                before,
-                agent,
-                evaluation,
-                _poses_from_json(poses),
-                key,
-                seconds,
-            )
+        for row in self._db.execute(f"SELECT {_STEP_COLUMNS} FROM steps ORDER BY step").fetchall():
+            yield _step_of(row)
+
+    def step(self, step: int) -> StepRecord | None:
+        """The interaction numbered `step`, or None if the store has none by that number."""
+        row = self._db.execute(f"SELECT {_STEP_COLUMNS} FROM steps WHERE step = ?", (step,)).fetchone()
+        return None if row is None else _step_of(row)
 
     def episodes(self) -> list[EpisodeRecord]:
         rows = self._db.execute("SELECT * FROM episodes ORDER BY episode").fetchall()
@@ -378,6 +365,30 @@ class RunStore:
             "cost_usd": cost,
             "cached_model_calls": cached,
         }
+
+
+_STEP_COLUMNS = (
+    "step, episode, cycle, skill, succeeded, outcome, agent_before, agent_graph, eval_graph, poses, action_key, seconds"
+)
+
+
+def _step_of(row: Sequence[Any]) -> StepRecord:
+    """A `steps` row (columns `_STEP_COLUMNS`) as a `StepRecord`."""
+    step, episode, cycle, skill, succeeded, outcome, before, agent, evaluation, poses, key, seconds = row
+    return StepRecord(
+        step,
+        episode,
+        cycle,
+        skill,
+        bool(succeeded),
+        json.loads(outcome),
+        before,
+        agent,
+        evaluation,
+        _poses_from_json(poses),
+        key,
+        seconds,
+    )
 
 
 def _poses_json(poses: Mapping[str, PoseRecord]) -> str:
