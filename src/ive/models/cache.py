@@ -87,7 +87,11 @@ def _canonical_json(value: dict) -> str:
 
 def request_key(request: ChatRequest, model_name: str) -> str:
     """Hex SHA-256 of the canonical JSON of `request` as sent to `model_name`; stable across runs."""
-    return hashlib.sha256(_canonical_json(canonical_request(request, model_name)).encode("utf-8")).hexdigest()
+    return _key_of(_canonical_json(canonical_request(request, model_name)))
+
+
+def _key_of(canonical_json: str) -> str:
+    return hashlib.sha256(canonical_json.encode("utf-8")).hexdigest()
 
 
 def describe_request(request: ChatRequest, key: str | None = None, words: int = 12) -> str:
@@ -151,6 +155,7 @@ class CachedChatModel:
         self._seen: Counter[str] = Counter()
         self._lock = threading.Lock()
         self._db: sqlite3.Connection | None = None
+        self._replay_models: list[str] | None = None
         if mode == "replay":
             self._db = _open_for_replay(self.path)
         elif mode == "record":
@@ -180,14 +185,20 @@ class CachedChatModel:
         return row is not None
 
     def recorded_models(self) -> list[str]:
-        """The model names found in the file, in the order first recorded."""
+        """The model names found in the file, in the order first recorded (read once in replay,
+        where the file is opened read-only and so never changes)."""
         if self._db is None:
             return []
+        if self._replay_models is not None:
+            return list(self._replay_models)
         with self._lock:
             rows = self._db.execute(
                 "SELECT model_name FROM completions GROUP BY model_name ORDER BY MIN(rowid)"
             ).fetchall()
-        return [row[0] for row in rows]
+        names = [row[0] for row in rows]
+        if self.mode == "replay":
+            self._replay_models = names
+        return list(names)
 
     def __len__(self) -> int:
         if self._db is None:
@@ -233,7 +244,8 @@ class CachedChatModel:
 
     def _record(self, request: ChatRequest) -> Completion:
         model_name = self._model_name or self._inner().name
-        key = request_key(request, model_name)
+        request_json = _canonical_json(canonical_request(request, model_name))
+        key = _key_of(request_json)
         completion = self._inner().complete(request)
         with self._lock:
             db = self._connection()
@@ -241,8 +253,7 @@ class CachedChatModel:
                 "SELECT COALESCE(MAX(occurrence) + 1, 0) FROM completions WHERE key = ?", (key,)
             ).fetchone()
             row = (
-                key, occurrence, model_name, request.module,
-                _canonical_json(canonical_request(request, model_name)),
+                key, occurrence, model_name, request.module, request_json,
                 completion.text, completion.model, completion.usage.prompt_tokens, completion.usage.completion_tokens,
                 completion.latency_s, completion.cost_usd, completion.finish_reason, time.time(),
             )  # fmt: skip
@@ -252,12 +263,14 @@ class CachedChatModel:
 
     def _replay(self, request: ChatRequest) -> Completion:
         names = [self._model_name] if self._model_name else self.recorded_models()
+        first_key = None
         for model_name in names:
             key = request_key(request, model_name)
             completion = self._lookup(key)
             if completion is not None:
                 return completion
-        key = request_key(request, names[0]) if names else request_key(request, "")
+            first_key = first_key or key
+        key = first_key or request_key(request, "")
         raise ReplayMissError(
             f"replay miss: no recorded completion in {self.path} for {describe_request(request, key)} "
             f"(models tried: {names or 'none recorded'}); the prompt, images or sampling settings differ "
