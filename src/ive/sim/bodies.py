@@ -3,12 +3,14 @@
 Collision shapes are compounds of convex hulls, one per `shapes.Piece`, loaded from small Wavefront OBJ
 files that this module writes once per process into a temporary directory (PyBullet's
 `createCollisionShapeArray` takes convex meshes only as files). Visual shapes are in-memory meshes.
-Both are cached per physics client. This module knows nothing of scenes, cameras or agents.
+Shape ids are cached per physics client; the visual meshes' vertex lists, once per process. This module
+knows nothing of scenes, cameras or agents.
 """
 
 from __future__ import annotations
 
 import atexit
+import functools
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -46,6 +48,14 @@ def piece_files(shape: str) -> list[str]:
     return paths
 
 
+@functools.cache
+def _visual_mesh_lists(shape: str) -> tuple[list[list[float]], list[int], list[list[float]]]:
+    """Vertices, triangle indices and normals of `shape`'s visual mesh as the lists PyBullet takes, built
+    once per process (the ids PyBullet gives them are per client, and die with every reset). Read-only."""
+    mesh = visual_mesh(shape_geometry(shape))
+    return mesh.vertices.tolist(), mesh.indices.tolist(), mesh.normals.tolist()
+
+
 @dataclass
 class ShapeCache:
     """Collision and visual shape ids created in one physics client (invalid after `resetSimulation`)."""
@@ -71,12 +81,12 @@ class ShapeCache:
     def visual_shape(self, shape: str, colour: str) -> int:
         key = (shape, colour)
         if key not in self.visual:
-            mesh = visual_mesh(shape_geometry(shape))
+            vertices, indices, normals = _visual_mesh_lists(shape)
             shape_id = p.createVisualShape(
                 p.GEOM_MESH,
-                vertices=mesh.vertices.tolist(),
-                indices=mesh.indices.tolist(),
-                normals=mesh.normals.tolist(),
+                vertices=vertices,
+                indices=indices,
+                normals=normals,
                 rgbaColor=(*colour_rgb(colour), 1.0),
                 specularColor=(0.1, 0.1, 0.1),
                 physicsClientId=self.client,
