@@ -55,7 +55,6 @@ from ive.perception import (
     arrange_drop,
     bbox_gap,
     cell_drop,
-    is_stacked_on,
     perceive,
     rests_over,
     side_drop,
@@ -316,7 +315,7 @@ def check_relation(before: Perception, after: Perception, skill: Skill, plan: Dr
     support = support_of(moved, visible, after)
     if skill.relation == STACKED_ON:
         target_before = before.objects[skill.target or ""]
-        if is_stacked_on(skill.obj, target_before.name, after):
+        if support == target_before.name:  # as is_stacked_on: support_of only ever names a visible object
             return None
         if support is None and rests_over(moved, target_before, after):
             return None  # it hides the target: seen lying over it, above its old top
