@@ -76,6 +76,7 @@ def test_rl_actions_map_to_the_workspace_as_the_gym_env_maps_them():
     command = to_command(np.array([-1.0, 1.0, 0.0, 3.0, 0.5]), workspace, rotation=True)
     assert command.pick == (0.25, 0.5) and command.place == (0.5, 0.5)
     assert command.rotation == pytest.approx(np.pi / 2)
+    assert command.action_key(workspace) == "A10>C10"  # as ive.runs.explore.action_key names the cells
     with pytest.raises(ValueError, match=r"expected an action of shape \(4,\), got \(5,\)"):
         to_command(np.zeros(5), workspace, rotation=False)
 

@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
+from ive.runs.explore import pick_place_key
 from ive.sim.gym_env import action_box, scale_action
 from ive.world import Workspace
 
@@ -33,9 +34,7 @@ class PickPlaceCommand:
 
     def action_key(self, workspace: Workspace) -> str:
         """The discrete action the metrics count, as `ive.runs.explore.action_key`: pick cell > place cell."""
-        pick = workspace.cell_at(*self.pick) or "out"
-        place = workspace.cell_at(*self.place) or "out"
-        return f"{pick}>{place}"
+        return pick_place_key(self.pick, self.place, workspace)
 
 
 def action_space(rotation: bool) -> spaces.Box:

@@ -34,8 +34,9 @@ import gymnasium as gym
 import numpy as np
 
 from ive.runs.config import ExploreConfig
-from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env, put_world_back, set_poses
+from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env, put_world_back, robot_record, set_poses
 from ive.runs.store import PoseRecord, RunStore
+from ive.tools.actions import FailureKind
 
 from .settings import RLSettings, require_rl
 
@@ -53,7 +54,6 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_DIR = "rl"
 """The learner's checkpoints, inside the run directory."""
-NOTHING_PICKED = "nothing picked"
 
 
 def pretrain_seed(seed: int, episode: int) -> int:
@@ -384,16 +384,13 @@ class RLSession:
         picked = result.picked
         outcome = {
             "succeeded": picked is not None,
-            "failure": None if picked is not None else NOTHING_PICKED,
+            "failure": None if picked is not None else str(FailureKind.NOTHING_PICKED),
             "message": _message(command, result.picked),
             "pick_point": list(command.pick),
             "place_point": list(command.place),
             "rotation": command.rotation,
             "action": [float(v) for v in np.asarray(action, dtype=np.float32).reshape(-1)],
-            "picked": picked,
-            "rest_position": list(result.rest_position) if result.rest_position else None,
-            "left_workspace": list(result.left_workspace),
-            "toppled": list(result.toppled),
+            **robot_record(result),
             "disturbed": list(result.moved),
         }
         cycle = {

@@ -44,7 +44,7 @@ from ive.sim import OracleConfig, TabletopEnv
 from ive.sim.scene import choose_objects
 from ive.tools.actions import ActionTools, SkillOutcome
 from ive.tools.skills import DEFAULT_TOOLS, parse_skills
-from ive.world import Observation, Workspace
+from ive.world import Observation, PickPlaceResult, Workspace
 
 CONFIG_FILE = "config.json"
 STORE_FILE = "run.sqlite"
@@ -130,8 +130,13 @@ def action_key(outcome: SkillOutcome, workspace: Workspace) -> str:
     result = outcome.result
     if result is None:
         return "noop"
-    pick = workspace.cell_at(*result.pick_xy) or "out"
-    place = workspace.cell_at(*result.place_xy) or "out"
+    return pick_place_key(result.pick_xy, result.place_xy, workspace)
+
+
+def pick_place_key(pick_xy: tuple[float, float], place_xy: tuple[float, float], workspace: Workspace) -> str:
+    """The discrete action of a pick-place at these points: pick cell > place cell (``"out"`` off the grid)."""
+    pick = workspace.cell_at(*pick_xy) or "out"
+    place = workspace.cell_at(*place_xy) or "out"
     return f"{pick}>{place}"
 
 
@@ -462,11 +467,19 @@ def outcome_record(outcome: SkillOutcome) -> dict[str, Any]:
         "message": outcome.message,
         "pick_point": list(outcome.pick_point) if outcome.pick_point is not None else None,
         "place_point": list(outcome.place_point) if outcome.place_point is not None else None,
+        **robot_record(result),
+        "disturbed": list(outcome.disturbed),
+    }
+
+
+def robot_record(result: PickPlaceResult | None) -> dict[str, Any]:
+    """What the robot reported of a pick-place, as JSON: the object picked, where it came to rest, and
+    what left the workspace or toppled (None, None, [], [] when nothing was executed)."""
+    return {
         "picked": result.picked if result is not None else None,
         "rest_position": list(result.rest_position) if result is not None and result.rest_position else None,
         "left_workspace": list(result.left_workspace) if result is not None else [],
         "toppled": list(result.toppled) if result is not None else [],
-        "disturbed": list(outcome.disturbed),
     }
 
 
