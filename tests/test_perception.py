@@ -127,6 +127,23 @@ def test_an_object_showing_only_a_sliver_has_no_room_for_the_suction_cup():
     assert base.pickable and 0.53 < base.pick_point[0] < 0.56  # on the 3 cm strip left uncovered
 
 
+def test_workspace_bounds_hold_alike_for_points_and_pixel_arrays():
+    ws = DEFAULT_WORKSPACE
+    assert ws.contains(0.25, 0.5) is True and ws.contains(0.75, -0.5) is True  # edges included
+    assert ws.contains(0.2499, 0.0) is False and ws.contains(0.5, float("nan")) is False
+    assert ws.contains(np.float64(0.5), np.float64(0.0)) is True
+    narrow = Workspace(x_min=0.3, x_max=0.7, y_min=-0.4, y_max=0.4)  # the synthetic view shows the default one only
+    perception = perceive(render({"block": BLOCK}), narrow)
+    x, y = perception.points[..., 0], perception.points[..., 1]
+    assert perception.in_workspace.dtype == bool and perception.in_workspace.shape == (H, W)
+    assert 0 < perception.in_workspace.sum() < H * W
+    expected = [
+        [narrow.contains(float(a), float(b)) for a, b in zip(xr, yr, strict=True)] for xr, yr in zip(x, y, strict=True)
+    ]
+    assert np.array_equal(perception.in_workspace, expected)
+    assert np.array_equal(narrow.contains(x, y), expected)
+
+
 def test_perceiving_the_same_observation_again_reuses_its_perception():
     obs = render({"block": BLOCK})
     first = perceive(obs)

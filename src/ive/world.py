@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, overload, runtime_checkable
 
 import numpy as np
 
@@ -46,8 +46,16 @@ class Workspace:
     def cell_size(self) -> tuple[float, float]:
         return ((self.x_max - self.x_min) / len(GRID_ROWS), (self.y_max - self.y_min) / GRID_COLUMNS)
 
-    def contains(self, x: float, y: float) -> bool:
-        return self.x_min <= x <= self.x_max and self.y_min <= y <= self.y_max
+    @overload
+    def contains(self, x: float, y: float) -> bool: ...
+
+    @overload
+    def contains(self, x: np.ndarray, y: np.ndarray) -> np.ndarray: ...
+
+    def contains(self, x: float | np.ndarray, y: float | np.ndarray) -> bool | np.ndarray:
+        """Whether (x, y) lies inside the bounds (edges included): a bool for scalars, elementwise for arrays."""
+        inside = (self.x_min <= x) & (x <= self.x_max) & (self.y_min <= y) & (y <= self.y_max)
+        return inside if isinstance(inside, np.ndarray) else bool(inside)
 
     def cell_bounds(self, cell: str) -> tuple[float, float, float, float]:
         """(x_lo, x_hi, y_lo, y_hi) of a grid cell such as ``"B8"``; ValueError if not a cell."""

@@ -164,7 +164,7 @@ def _measure(observation: Observation, workspace: Workspace, view: str) -> Perce
     points = camera.pixels_to_world(rows.ravel(), cols.ravel()).reshape(h, w, 3)
     background = camera.segmentation == BACKGROUND_ID
     ground = background & (np.abs(points[..., 2] - workspace.table_z) <= GROUND_TOLERANCE)
-    in_ws = _inside(points, workspace)
+    in_ws = workspace.contains(points[..., 0], points[..., 1])
     objects = {name: object_geometry(camera, points, name, oid) for name, oid in observation.objects.items()}
     return Perception(camera, workspace, points, ground, in_ws, objects, _pixel_pitch(points))
 
@@ -227,11 +227,6 @@ def _invisible(name: str, object_id: int, mask: np.ndarray) -> ObjectGeometry:
     return ObjectGeometry(
         name, object_id, False, 0, 0, mask, mask, np.zeros((0, 3)), nan, nan, (nan, nan), (nan,) * 4, (nan,) * 3
     )
-
-
-def _inside(points: np.ndarray, ws: Workspace) -> np.ndarray:
-    x, y = points[..., 0], points[..., 1]
-    return (x >= ws.x_min) & (x <= ws.x_max) & (y >= ws.y_min) & (y <= ws.y_max)
 
 
 def _pixel_pitch(points: np.ndarray) -> float:

@@ -163,13 +163,7 @@ def _backdrop(
     seen = np.isfinite(z) & (z > 0) & (z < far)
     depth = np.where(seen, z, far).astype(np.float32)
     points = origin + (rays * depth[..., None]) @ rotation.T
-    inside = (
-        seen
-        & (points[..., 0] >= workspace.x_min)
-        & (points[..., 0] <= workspace.x_max)
-        & (points[..., 1] >= workspace.y_min)
-        & (points[..., 1] <= workspace.y_max)
-    )
+    inside = seen & workspace.contains(points[..., 0], points[..., 1])
     rgb = np.empty((config.height, config.width, 3), dtype=np.uint8)
     rgb[:] = TABLE_RGB
     rgb[inside] = WORKSPACE_RGB
