@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+import ive.compare as compare_module
 from ive.compare import (
     FAILED,
     RAN,
@@ -30,6 +31,7 @@ from ive.compare import (
     method_overrides,
     parse_methods,
     parse_seeds,
+    plan_jobs,
     receive_archive,
     run_job,
 )
@@ -136,6 +138,21 @@ def test_a_rerun_skips_the_finished_jobs(comparison):
     assert again.summaries == first.summaries
 
 
+def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
+    out, *_ = comparison
+    looked: list[Path] = []
+    real_run_state = compare_module.run_state
+
+    def counting(run_dir, config):
+        looked.append(Path(run_dir))
+        return real_run_state(run_dir, config)
+
+    monkeypatch.setattr(compare_module, "run_state", counting)
+    again = compare(METHODS, 2, STEPS, "vima5", out, workers=0)
+    assert {job.status for job in again.jobs} == {SKIPPED}
+    assert sorted(looked) == sorted(out / method / f"seed{seed}" for method in METHODS for seed in (0, 1))
+
+
 def test_a_run_of_another_configuration_is_never_overwritten(comparison):
     out, *_ = comparison
     with pytest.raises(CompareError, match="steps=4"):
@@ -153,6 +170,7 @@ def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         explore(config, out / "random" / "seed1", interrupt)
+    assert [job.state for job in plan_jobs(["random"], [0, 1, 2], 3, "vima5", out)] == ["complete", "partial", "new"]
     updates: list[JobUpdate] = []
     result = compare(["random"], [0, 1], 3, "vima5", out, workers=0, on_progress=updates.append)
     assert [(j.seed, j.status) for j in result.jobs] == [(0, SKIPPED), (1, RESUMED)]

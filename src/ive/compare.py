@@ -182,7 +182,8 @@ class Job:
     """One (method, seed) run: the config it runs and the directory it alone writes.
 
     `root` and `token` let a Ray worker tell whether it sees the driver's filesystem; `archive` is
-    a partial run directory (tar.gz) shipped to a worker that does not.
+    a partial run directory (tar.gz) shipped to a worker that does not. `state` is what `plan_jobs`
+    found in `out` (`complete`, `partial` or `new`, as `run_state` says); `run_job` looks again.
     """
 
     method: str
@@ -192,6 +193,7 @@ class Job:
     root: str = ""
     token: str = ""
     archive: bytes | None = field(default=None, repr=False)
+    state: str = ""
 
 
 @dataclass(frozen=True)
@@ -567,17 +569,20 @@ def plan_jobs(
     if len(set(seed_list)) != len(seed_list):
         raise CompareError(f"a seed is named twice in {seed_list}")
     dirs: dict[str, str] = {}
+    dirnames: dict[str, str] = {}
     for method in methods:
         name = method_dirname(method)
         if name in dirs:
             raise CompareError(f"{method!r} and {dirs[name]!r} would share the directory {name!r}")
         dirs[name] = method
-    rl = needs_rl_extra(methods)
+        dirnames[method] = name
+    method_fields = {method: method_overrides(method) for method in methods}
+    rl = [m for m in methods if method_fields[m].get("agent") in RL_AGENTS]
     if rl and importlib.util.find_spec("torch") is None:
         raise CompareError(f"{', '.join(rl)} need the extra 'rl': pip install 'ive[rl]'")
     jobs = []
     for method in methods:
-        overrides = method_overrides(method)
+        overrides = method_fields[method]
         if overrides.get("agent") in RL_AGENTS and rl_pretrain_steps:
             overrides["pretrain_steps"] = rl_pretrain_steps
         for seed in seed_list:
@@ -588,9 +593,9 @@ def plan_jobs(
                 config = ExploreConfig(**fields)
             except (ConfigError, TypeError) as error:
                 raise CompareError(f"{method}: {error}") from None
-            run_dir = out / method_dirname(method) / f"seed{seed}"
-            run_state(run_dir, config)  # raises on a run of another configuration
-            jobs.append(Job(method, seed, str(run_dir), config.to_dict(), root=str(out)))
+            run_dir = out / dirnames[method] / f"seed{seed}"
+            state = run_state(run_dir, config)  # raises on a run of another configuration
+            jobs.append(Job(method, seed, str(run_dir), config.to_dict(), root=str(out), state=state))
     return jobs
 
 
@@ -646,7 +651,7 @@ def compare(
     write([])
     to_run = []
     for job in jobs:
-        if run_state(Path(job.out), ExploreConfig.from_dict(job.config)) == "complete":
+        if job.state == "complete":
             tracker.finish(JobResult(job.method, job.seed, job.out, SKIPPED))
         else:
             tracker.update(JobUpdate(job.method, job.seed, PENDING, 0, steps))
