@@ -27,7 +27,7 @@ import numpy as np
 from ive.agent.types import ExplorerContext, Proposal, Verdict, VerifierContext
 from ive.perception import Perception, perceive
 from ive.perception.relations import NEAR_GAP, relations_from
-from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
+from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.tools.actions import SkillOutcome
 from ive.tools.skills import DEFAULT_TOOLS, RELATIONS, Skill, ToolRegistry
@@ -191,10 +191,10 @@ class SkillEffectModel:
         reach = state.radii.get(skill.target, 0.05) + RELATION_OFFSET
         offset = {
             STACKED_ON: (0.0, 0.0),
-            "To The Left Of": (-reach, 0.0),
-            "To The Right Of": (reach, 0.0),
-            "In Front Of": (0.0, -reach),
-            "Behind": (0.0, reach),
+            TO_THE_LEFT_OF: (-reach, 0.0),
+            TO_THE_RIGHT_OF: (reach, 0.0),
+            IN_FRONT_OF: (0.0, -reach),
+            BEHIND: (0.0, reach),
         }.get(skill.args[0], (0.0, 0.0))
         return (tx + offset[0], ty + offset[1])
 

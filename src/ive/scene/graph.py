@@ -14,6 +14,11 @@ import networkx as nx
 
 STACKED_ON = "Stacked On"
 NEAR = "Near"
+IN_FRONT_OF = "In Front Of"
+BEHIND = "Behind"
+TO_THE_LEFT_OF = "To The Left Of"
+TO_THE_RIGHT_OF = "To The Right Of"
+"""The four directions of the paper's Relation-Based Placement tool (and of the oracle's fine level)."""
 
 
 _QUOTES = "\"'`\u2018\u2019\u201c\u201d*"

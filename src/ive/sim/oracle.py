@@ -36,12 +36,9 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Literal
 
-from ive.scene.graph import NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
-
-IN_FRONT_OF = "In Front Of"
-BEHIND = "Behind"
-LEFT_OF = "To The Left Of"
-RIGHT_OF = "To The Right Of"
+from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
+from ive.scene.graph import TO_THE_LEFT_OF as LEFT_OF
+from ive.scene.graph import TO_THE_RIGHT_OF as RIGHT_OF
 
 FINE_RELATIONS = RelationVocabulary(
     names=(STACKED_ON, NEAR, IN_FRONT_OF, BEHIND, LEFT_OF, RIGHT_OF), symmetric=frozenset({NEAR})

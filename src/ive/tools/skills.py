@@ -33,18 +33,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+from ive.scene.graph import BEHIND, IN_FRONT_OF, STACKED_ON, TO_THE_LEFT_OF, TO_THE_RIGHT_OF
 from ive.world import GRID_COLUMNS, GRID_ROWS
 
-RELATIONS = ("In Front Of", "Behind", "To The Left Of", "To The Right Of", "Stacked On")
+RELATIONS = (IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, STACKED_ON)
 """The Relation-Based Placement tool's relations, in the paper's order and spelling."""
-
-STACKED_ON, IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF = (
-    "Stacked On",
-    "In Front Of",
-    "Behind",
-    "To The Left Of",
-    "To The Right Of",
-)
 
 _RELATION_ALIASES = {
     "on": STACKED_ON,
