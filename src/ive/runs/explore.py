@@ -308,7 +308,7 @@ class _Session:
 
     def run(self, on_progress: OnProgress | None = None) -> None:
         config = self.config
-        step = self.store.count_steps()
+        step = self.recorder.steps_done
         empty_cycles = 0
         if on_progress:
             on_progress(self.recorder.progress())
@@ -323,7 +323,7 @@ class _Session:
                     f"{empty_cycles} cycles in a row produced nothing to execute (last attempts: "
                     f"{[a.error for a in plan.attempts]}); the run store keeps every attempt and model call"
                 )
-            step = self.store.count_steps()
+            step = self.recorder.steps_done
 
     def _cycle(self, step: int, budget: int, on_progress: OnProgress | None) -> CyclePlan:
         """Plan once and execute up to `budget` skills, recording each interaction as it happens."""
@@ -331,10 +331,11 @@ class _Session:
         self.loop.tools.rng = np.random.default_rng([config.seed, step, 2])
         cycle = store.next_cycle()
         before = dict(self.loop.timings.seconds)
-        recorded: list[int] = []
+        recorded = False  # whether an interaction (and so the cycle with it) is in the store
         errors: list[str] = []
 
         def on_interaction(interaction: Interaction, plan: CyclePlan) -> None:
+            nonlocal recorded
             first = not recorded
             calls = [*(plan.calls if first else ()), *interaction.calls]
             errors.extend(c.error for c in calls)
@@ -351,7 +352,7 @@ class _Session:
                 new_cycle=plan.to_dict() if first else None,
                 calls=[call_record(c, cycle, interaction.index) for c in calls],
             )
-            recorded.append(interaction.index)
+            recorded = True
             if on_progress:
                 on_progress(self.recorder.progress())
 
