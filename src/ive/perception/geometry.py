@@ -49,7 +49,7 @@ class ObjectGeometry:
         pixel_count: visible pixels; `footprint_count`: pixels of its filled footprint.
         mask, footprint: (H, W) boolean images (visible part; convex hull of it, filled).
         points: (N, 3) visible points.
-        top_height: highest visible z; `mean_height`: mean visible z.
+        top_height: highest visible z.
         mask_midpoint: mean (x, y) of the footprint.
         bbox: (x_lo, x_hi, y_lo, y_hi) of the footprint.
         pick_point: (x, y, z) on the top surface, deepest inside it.
@@ -66,7 +66,6 @@ class ObjectGeometry:
     footprint: np.ndarray
     points: np.ndarray
     top_height: float
-    mean_height: float
     mask_midpoint: tuple[float, float]
     bbox: tuple[float, float, float, float]
     pick_point: tuple[float, float, float]
@@ -177,8 +176,7 @@ def object_geometry(camera: CameraView, points: np.ndarray, name: str, object_id
         return _invisible(name, object_id, mask)
     footprint = fill_convex(mask)
     visible_points = points[mask]
-    z = visible_points[:, 2]
-    top = float(z.max())
+    top = float(visible_points[:, 2].max())
     footprint_xy = points[footprint][:, :2]
     x_lo, y_lo = footprint_xy.min(axis=0)
     x_hi, y_hi = footprint_xy.max(axis=0)
@@ -194,7 +192,6 @@ def object_geometry(camera: CameraView, points: np.ndarray, name: str, object_id
         footprint=footprint,
         points=visible_points,
         top_height=top,
-        mean_height=float(z.mean()),
         mask_midpoint=(float(mid[0]), float(mid[1])),
         bbox=(float(x_lo), float(x_hi), float(y_lo), float(y_hi)),
         pick_point=pick,
@@ -225,7 +222,7 @@ def _pick_point(mask: np.ndarray, points: np.ndarray, top: float) -> tuple[tuple
 def _invisible(name: str, object_id: int, mask: np.ndarray) -> ObjectGeometry:
     nan = float("nan")
     return ObjectGeometry(
-        name, object_id, False, 0, 0, mask, mask, np.zeros((0, 3)), nan, nan, (nan, nan), (nan,) * 4, (nan,) * 3
+        name, object_id, False, 0, 0, mask, mask, np.zeros((0, 3)), nan, (nan, nan), (nan,) * 4, (nan,) * 3
     )
 
 

@@ -135,9 +135,7 @@ def _direction(a: str, pa: ObjectPose, b: str, pb: ObjectPose) -> Relation:
     return Relation(a, IN_FRONT_OF if dy < 0 else BEHIND, b)
 
 
-def _axis_gaps(pa: ObjectPose, pb: ObjectPose, axes: range) -> list[float]:
-    return [max(0.0, pa.extent_min[k] - pb.extent_max[k], pb.extent_min[k] - pa.extent_max[k]) for k in axes]
-
-
 def _gap_xy(pa: ObjectPose, pb: ObjectPose) -> float:
-    return math.hypot(*_axis_gaps(pa, pb, range(2)))
+    """Euclidean gap between the two extents' xy projections (0 where they overlap)."""
+    dx, dy = (max(0.0, pa.extent_min[k] - pb.extent_max[k], pb.extent_min[k] - pa.extent_max[k]) for k in (0, 1))
+    return math.hypot(dx, dy)
