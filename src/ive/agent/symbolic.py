@@ -155,7 +155,7 @@ class SkillEffectModel:
             near[1] += 1
 
     def success_rate(self, skill: Skill) -> float:
-        ok, total = self.success_counts.get((skill_kind(skill), skill.target), (0, 0))
+        ok, total = self.attempts(skill)
         return (ok + 1) / (total + 2)
 
     def attempts(self, skill: Skill) -> tuple[int, int]:
