@@ -183,13 +183,19 @@ class RND:
 
     def update(self, obs: np.ndarray | torch.Tensor) -> float:
         """One Adam step of the predictor on a batch of observations; returns the loss before it."""
+        _, loss = self._train_step(obs)
+        return loss
+
+    def _train_step(self, obs: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, float]:
+        """One Adam step of the predictor on the mean error over `obs`; returns the per-observation errors
+        (detached) and their mean, the loss, from before the step."""
         errors = self._errors(obs)
         loss = errors.mean()
         self.optimizer.zero_grad()
         loss.backward()
         self.optimizer.step()
         self.updates += 1
-        return float(loss.detach())
+        return errors.detach(), float(loss.detach())
 
     # --- serving SAC -----------------------------------------------------------------------------
 
@@ -206,13 +212,8 @@ class RND:
 
     def batch_rewards(self, batch_inds: np.ndarray, samples: ReplayBufferSamples) -> torch.Tensor:
         """Rewards of the sampled transitions (error on next_obs) and one predictor step on them."""
-        errors = self._errors(samples.next_observations)
-        loss = errors.mean()
-        self.optimizer.zero_grad()
-        loss.backward()
-        self.optimizer.step()
-        self.updates += 1
-        return (errors.detach() / self.reward_std).reshape(-1, 1).to(samples.rewards.dtype)
+        errors, _ = self._train_step(samples.next_observations)
+        return (errors / self.reward_std).reshape(-1, 1).to(samples.rewards.dtype)
 
     # --- checkpoints -----------------------------------------------------------------------------
 

@@ -153,10 +153,7 @@ class RLSession:
         try:
             self.recorder = Recorder(config, self.out, store, self.env)
             self.capacity = max(1, config.steps + config.pretrain_steps)
-            obs_shape = (3, *self.settings.image_size)
-            self.intrinsic: IntrinsicReward = make_intrinsic(
-                config.agent, obs_shape, self.capacity, self.settings, config.seed
-            )
+            self.intrinsic: IntrinsicReward = self._new_intrinsic()
             self.gym_env = _SessionEnv(self)
             self.venv = DummyVecEnv([lambda: self.gym_env])
             self.model: _SAC | None = None
@@ -196,6 +193,12 @@ class RLSession:
         return "pretrain" if self.pretrain_done < self.config.pretrain_steps else "budget"
 
     # --- the learner -----------------------------------------------------------------------------
+
+    def _new_intrinsic(self) -> IntrinsicReward:
+        """A fresh intrinsic reward of the run's agent, over the learner's channel-first observations."""
+        return make_intrinsic(
+            self.config.agent, (3, *self.settings.image_size), self.capacity, self.settings, self.config.seed
+        )
 
     def _new_model(self) -> _SAC:
         s = self.settings
@@ -255,9 +258,7 @@ class RLSession:
             self.intrinsic.load_state_dict(torch.load(directory / "intrinsic.pt", weights_only=False))
         except Exception as error:  # a checkpoint we cannot read must not stop the run
             log.warning("cannot load the learner checkpoint %s (%s): a fresh learner continues", directory, error)
-            self.intrinsic = make_intrinsic(
-                self.config.agent, (3, *self.settings.image_size), self.capacity, self.settings, self.config.seed
-            )
+            self.intrinsic = self._new_intrinsic()
             return
         self.model = self._attach(model)
         self.pretrain_done = int(state["pretrain_done"])
