@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import html
 import importlib.util
 import json
 import os
@@ -10,6 +11,7 @@ import signal
 import statistics
 import time
 import xml.etree.ElementTree as ElementTree
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,9 @@ from PIL import Image
 
 import ive.compare as compare_module
 from ive.compare import (
+    COSTS,
     FAILED,
+    METRICS,
     RAN,
     RESUMED,
     RUNNING,
@@ -26,15 +30,20 @@ from ive.compare import (
     CompareError,
     Job,
     JobUpdate,
+    Stat,
     compare,
+    cost_cell,
     method_dirname,
     method_overrides,
+    metric_cell,
     parse_methods,
     parse_seeds,
     plan_jobs,
+    ratio_cell,
     receive_archive,
     run_job,
 )
+from ive.report import comparison_page
 from ive.runs.config import ExploreConfig
 from ive.runs.explore import explore
 from ive.runs.store import RunStore
@@ -109,6 +118,26 @@ def test_the_table_gives_mean_and_sd_over_seeds_and_ratios_to_the_random_selecto
                  "unique scene graphs ÷ random", "## Cost per run", "s / interaction", " ± "):  # fmt: skip
         assert text in markdown
     assert result.table_md == out / "table.md" and not result.failed
+
+
+def test_the_table_cells_are_the_same_in_markdown_and_html(comparison):
+    out, result, _, _ = comparison
+    summary = {s.method: s for s in result.summaries}["ive"]
+    stat = Stat(2.0, 0.5, 2)
+    summary = replace(summary, metrics={**summary.metrics, "unique_scene_graphs": stat, "state_entropy": stat})
+    summary = replace(summary, ratios={"random": {"state_entropy": 0.5}}, costs={**summary.costs, "cost_usd": stat})
+    assert metric_cell(summary, "unique_scene_graphs") == "2.0 ± 0.5"
+    assert metric_cell(summary, "state_entropy") == "2.000 ± 0.500"
+    assert ratio_cell(summary, "random", "state_entropy") == "0.50×"
+    assert ratio_cell(summary, "random", "empowerment") == ratio_cell(summary, "sac-rnd", "state_entropy") == "–"
+    assert cost_cell(summary, "cost_usd") == "2.0000"
+    page = comparison_page(out)
+    markdown = (out / "table.md").read_text()
+    for s in result.summaries:
+        cells = [metric_cell(s, k) for k in METRICS] + [ratio_cell(s, "random", k) for k in METRICS]
+        cells += [cost_cell(s, k) for k in COSTS]
+        for cell in cells:
+            assert f" {cell} |" in markdown and f">{html.escape(cell)}</td>" in page
 
 
 def test_figures_are_written_as_png_and_svg_with_one_colour_per_method(comparison):

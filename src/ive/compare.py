@@ -821,6 +821,21 @@ def format_cost(key: str, stat: Stat) -> str:
     return f"{stat.mean:,.0f}"
 
 
+def metric_cell(summary: MethodSummary, key: str) -> str:
+    """A metric's table cell: unique scene graphs to 1 place, the entropies (nats) to 3."""
+    return format_stat(summary.metrics[key], 1 if key == "unique_scene_graphs" else 3)
+
+
+def ratio_cell(summary: MethodSummary, reference: str, key: str) -> str:
+    """The cell of a metric's ratio to the baseline `reference`."""
+    return format_ratio(summary.ratios.get(reference, {}).get(key))
+
+
+def cost_cell(summary: MethodSummary, key: str) -> str:
+    """A cost's table cell."""
+    return format_cost(key, summary.costs[key])
+
+
 def table_rows(summaries: Sequence[MethodSummary]) -> list[dict[str, Any]]:
     """One flat record per method: metric means and sds, ratios to each baseline, mean costs per run."""
     references = references_of(summaries)
@@ -856,7 +871,7 @@ def markdown_table(
         "|---|---:|" + "---:|" * len(METRICS),
     ]
     for s in summaries:
-        cells = [format_stat(s.metrics[key], 1 if key == "unique_scene_graphs" else 3) for key in METRICS]
+        cells = [metric_cell(s, key) for key in METRICS]
         lines.append(f"| {s.method} | {s.runs} | " + " | ".join(cells) + " |")
     references = references_of(summaries)
     if references:
@@ -865,14 +880,14 @@ def markdown_table(
         lines += ["", f"### ÷ {ref}", "", "| method | " + " | ".join(f"{m} ÷ {ref}" for m in METRICS.values()) + " |"]
         lines.append("|---|" + "---:|" * len(METRICS))
         for s in summaries:
-            cells = [format_ratio(s.ratios.get(ref, {}).get(key)) for key in METRICS]
+            cells = [ratio_cell(s, ref, key) for key in METRICS]
             lines.append(f"| {s.method} | " + " | ".join(cells) + " |")
     lines += ["", "## Cost per run", "", "Means over seeds: model calls and tokens of the whole run, seconds per "
               "interaction of wall clock (simulation, perception and model latency).", ""]  # fmt: skip
     lines.append("| method | " + " | ".join(COSTS.values()) + " |")
     lines.append("|---|" + "---:|" * len(COSTS))
     for s in summaries:
-        lines.append(f"| {s.method} | " + " | ".join(format_cost(key, s.costs[key]) for key in COSTS) + " |")
+        lines.append(f"| {s.method} | " + " | ".join(cost_cell(s, key) for key in COSTS) + " |")
     failed = [j for j in (_job_record(j) for j in jobs) if j["status"] == FAILED]
     if failed:
         lines += ["", "## Failed jobs", ""]

@@ -35,11 +35,11 @@ from ive.compare import (
     CompareError,
     Comparison,
     MethodSummary,
-    format_cost,
-    format_ratio,
-    format_stat,
+    cost_cell,
     load_comparison,
     load_run_metrics,
+    metric_cell,
+    ratio_cell,
     references_of,
     summarize_metrics,
 )
@@ -621,10 +621,7 @@ def _comparison_figures(out: Path) -> list[str]:
 
 
 def _comparison_tables(summaries: Sequence[MethodSummary]) -> list[str]:
-    metric_rows = [
-        (s.method, s.runs, *(format_stat(s.metrics[k], 1 if k == "unique_scene_graphs" else 3) for k in METRICS))
-        for s in summaries
-    ]
+    metric_rows = [(s.method, s.runs, *(metric_cell(s, k) for k in METRICS)) for s in summaries]
     parts = [
         "<h2>Exploration metrics</h2>",
         '<p class="sub">Mean ± sample sd over the seeds with a finished run (n); entropy, information gain and '
@@ -639,9 +636,9 @@ def _comparison_tables(summaries: Sequence[MethodSummary]) -> list[str]:
         ]
     for ref in references:
         headers = ["method", *(f"{m} ÷ {ref}" for m in METRICS.values())]
-        rows = [(s.method, *(format_ratio(s.ratios.get(ref, {}).get(k)) for k in METRICS)) for s in summaries]
+        rows = [(s.method, *(ratio_cell(s, ref, k) for k in METRICS)) for s in summaries]
         parts.append(_table(headers, rows, (False, *[True] * len(METRICS))))
-    cost_rows = [(s.method, *(format_cost(k, s.costs[k]) for k in COSTS)) for s in summaries]
+    cost_rows = [(s.method, *(cost_cell(s, k) for k in COSTS)) for s in summaries]
     parts += [
         "<h3>Cost per run</h3>",
         '<p class="sub">Means over seeds: model calls and tokens of the whole run, seconds per interaction.</p>',
