@@ -374,12 +374,10 @@ def _pool_job(job: Job) -> JobResult:
 class _Tracker:
     """The driver's view of the jobs: forwards updates, keeps results, rewrites comparison.json."""
 
-    def __init__(
-        self, on_update: OnJobUpdate | None, write: Callable[[list[JobResult]], None], totals: Mapping[Any, int]
-    ) -> None:
+    def __init__(self, on_update: OnJobUpdate | None, write: Callable[[list[JobResult]], None], total: int) -> None:
         self.on_update = on_update
         self.write = write
-        self.totals = totals
+        self.total = total  # every job's interaction budget
         self.started: set[tuple[str, int]] = set()
         self.results: dict[tuple[str, int], JobResult] = {}
 
@@ -393,9 +391,8 @@ class _Tracker:
         receive_archive(result)
         result = replace(result, archive=None)
         self.results[(result.method, result.seed)] = result
-        total = self.totals.get((result.method, result.seed), 0)
-        done = total if result.status != FAILED else 0
-        self.update(JobUpdate(result.method, result.seed, result.status, done, total, result.error))
+        done = self.total if result.status != FAILED else 0
+        self.update(JobUpdate(result.method, result.seed, result.status, done, self.total, result.error))
         self.write(list(self.results.values()))
 
 
@@ -647,7 +644,7 @@ def compare(
             records.append(result.to_dict(out))
         _write_json(out / COMPARISON_FILE, {**header, "updated": _now(), "jobs": records})
 
-    tracker = _Tracker(on_progress, write, {key: steps for key in dirs})
+    tracker = _Tracker(on_progress, write, steps)
     write([])
     to_run = []
     for job in jobs:
@@ -765,21 +762,22 @@ def summarize_metrics(
     for method, seed, run_dir in runs:
         if Path(run_dir) in metrics:
             by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)]))
-    base: dict[str, tuple[list[int], dict[str, Stat], dict[str, Stat], list, list]] = {}
+    summaries = []
     for method, records in by_method.items():
         records.sort(key=lambda item: item[0])
         values = [r for _, r in records]
         stats = {key: Stat.of(r.get(key) for r in values) for key in METRICS}
         costs = {key: Stat.of(r.get(key) for r in values) for key in COSTS}
-        growth = [tuple(float(x) for x in r.get("growth_curve", [])) for r in values]
-        entropy = [tuple(float(x) for x in r.get("entropy_curve", [])) for r in values]
-        base[method] = ([s for s, _ in records], stats, costs, growth, entropy)
-    references = [m for m in (RANDOM_METHOD, *RL_METHODS) if m in base and base[m][0]]
-    summaries = []
-    for method, (seed_list, stats, costs, growth, entropy) in base.items():
-        ratios = {ref: {key: _ratio(stats[key].mean, base[ref][1][key].mean) for key in METRICS} for ref in references}
-        summaries.append(MethodSummary(method, tuple(seed_list), stats, costs, ratios, tuple(growth), tuple(entropy)))
-    return summaries
+        growth = tuple(tuple(float(x) for x in r.get("growth_curve", [])) for r in values)
+        entropy = tuple(tuple(float(x) for x in r.get("entropy_curve", [])) for r in values)
+        summaries.append(MethodSummary(method, tuple(s for s, _ in records), stats, costs, {}, growth, entropy))
+    by_name = {s.method: s for s in summaries}
+    references = [by_name[method] for method in references_of(summaries)]
+    return [replace(s, ratios={ref.method: _ratios(s, ref) for ref in references}) for s in summaries]
+
+
+def _ratios(summary: MethodSummary, reference: MethodSummary) -> dict[str, float | None]:
+    return {key: _ratio(summary.metrics[key].mean, reference.metrics[key].mean) for key in METRICS}
 
 
 def _ratio(value: float | None, reference: float | None) -> float | None:
