@@ -18,6 +18,7 @@ from ive.cli import app
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.explore import explore
 from ive.runs.store import RunStore
+from ive.runs.summary import read_metrics
 from ive.scene import SceneGraph
 
 runner = CliRunner()
@@ -71,6 +72,14 @@ def test_the_store_reads_one_interaction_by_its_number(short_run: Path):
         steps = list(store.steps())
         assert [store.step(s.step) for s in steps] == steps
         assert store.step(len(steps)) is None and store.step(-1) is None
+
+
+def test_read_metrics_reads_a_finished_run_and_nothing_else(short_run: Path, tmp_path: Path):
+    assert read_metrics(short_run) == json.loads((short_run / "metrics.json").read_text())
+    assert read_metrics(short_run)["interactions"] == 8
+    assert read_metrics(tmp_path) is None  # no metrics.json: a run that has not finished
+    (tmp_path / "metrics.json").write_text('{"interactions": 8')  # cut short while being written
+    assert read_metrics(tmp_path) is None
 
 
 def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):

@@ -110,7 +110,7 @@ def _run(
         if resuming:
             session.restore()
         session.run(on_progress)
-    metrics, plots = write_metrics(out, config)
+    metrics, plots = write_metrics(out, config, store)
     return ExploreResult(out, metrics, tuple(plots))
 
 

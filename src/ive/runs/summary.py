@@ -23,6 +23,9 @@ from ive.runs.config import ExploreConfig  # noqa: E402
 from ive.runs.store import EpisodeRecord, RunStore, StepRecord  # noqa: E402
 from ive.scene.graph import SceneGraph  # noqa: E402
 
+METRICS_FILE = "metrics.json"
+"""The run's metrics, in its run directory (`write_metrics`, `read_metrics`)."""
+
 
 def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Interaction]:
     """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
@@ -87,12 +90,27 @@ def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
     }
 
 
-def write_metrics(out: Path, config: ExploreConfig) -> tuple[dict[str, Any], list[Path]]:
-    """Write metrics.json and the plots into the run directory `out`; returns the metrics and plot paths."""
-    with RunStore.open(out / "run.sqlite") as store:
-        metrics = compute_metrics(store, config)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+def write_metrics(out: Path, config: ExploreConfig, store: RunStore) -> tuple[dict[str, Any], list[Path]]:
+    """Write metrics.json and the plots of the run in `store` into its run directory `out`; returns the
+    metrics and plot paths. `store` is the run's open store (the caller's connection, not a second one)."""
+    metrics = compute_metrics(store, config)
+    (out / METRICS_FILE).write_text(json.dumps(metrics, indent=2) + "\n")
     return metrics, [plot_growth(metrics, out / "growth.png"), plot_entropy(metrics, out / "entropy.png")]
+
+
+def read_metrics(run_dir: Path) -> dict[str, Any] | None:
+    """The metrics.json of the run directory `run_dir` as `write_metrics` wrote it, or None when there
+    is no such file or it does not hold valid JSON (a run still going, or one killed while writing it).
+
+    Other errors (an unreadable file, bytes that are not UTF-8) propagate, as they would from reading it.
+    """
+    path = Path(run_dir) / METRICS_FILE
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
 
 
 def plot_growth(metrics: dict[str, Any], path: Path) -> Path:
