@@ -205,7 +205,12 @@ class ExplorationLoop:
     # --- one cycle -------------------------------------------------------------------------------
 
     def cycle(self, budget: int, on_interaction: Callable[[Interaction, CyclePlan], None], step: int = 0) -> CyclePlan:
-        """Plan once and execute up to `budget` skills; `step` numbers the first interaction."""
+        """Plan once and execute up to `budget` skills; `step` numbers the first interaction.
+
+        The tools' random choices (arrange's drop point) are reseeded from `(seed, step)`, as the
+        explorer is in `plan`, so a resumed run repeats them.
+        """
+        self.tools.rng = np.random.default_rng([self.seed, step, 2])
         observation, current = self.observe()
         with self.timings.measure("plan"):
             plan = self.plan(observation, current, step)

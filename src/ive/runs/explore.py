@@ -327,8 +327,7 @@ class _Session:
 
     def _cycle(self, step: int, budget: int, on_progress: OnProgress | None) -> CyclePlan:
         """Plan once and execute up to `budget` skills, recording each interaction as it happens."""
-        config, store = self.config, self.store
-        self.loop.tools.rng = np.random.default_rng([config.seed, step, 2])
+        store = self.store
         cycle = store.next_cycle()
         before = dict(self.loop.timings.seconds)
         recorded = False  # whether an interaction (and so the cycle with it) is in the store
