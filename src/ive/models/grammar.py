@@ -11,7 +11,14 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from ive.scene.graph import DEFAULT_RELATIONS
+from ive.scene.graph import (
+    BEHIND,
+    DEFAULT_RELATIONS,
+    IN_FRONT_OF,
+    STACKED_ON,
+    TO_THE_LEFT_OF,
+    TO_THE_RIGHT_OF,
+)
 from ive.world import Workspace
 
 OBJECT = "object"
@@ -20,7 +27,7 @@ OBJECT = "object"
 NUMBER = "number"
 """A skill argument slot that takes a number (``90``, ``-12.5``)."""
 
-PLACEMENT_RELATIONS = ("In Front Of", "Behind", "To The Left Of", "To The Right Of", "Stacked On")
+PLACEMENT_RELATIONS = (IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, STACKED_ON)
 """The paper's relations for ``move(obj_a, RELATION, obj_b)`` (Appendix, Action Types)."""
 
 GRID_CELLS = Workspace.cells()
