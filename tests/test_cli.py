@@ -1,12 +1,16 @@
-"""The `ive compare` and `ive report` commands: thin wrappers, checked end to end on a tiny comparison."""
+"""The `ive compare`, `ive report` and `ive runs steps` commands: thin wrappers, checked end to end on tiny runs."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from typer.testing import CliRunner
 
 from ive.cli import app
+from ive.runs.config import ExploreConfig
+from ive.runs.explore import explore
+from ive.runs.store import RunStore
 
 runner = CliRunner()
 
@@ -30,3 +34,22 @@ def test_compare_rejects_an_unknown_method_in_one_line(tmp_path: Path):
     result = runner.invoke(app, ["compare", "--methods", "ive,smart", "--steps", "3", "--out", str(tmp_path / "x")])
     assert result.exit_code == 2
     assert "smart" in result.output and "Traceback" not in result.output
+
+
+def test_runs_steps_prints_each_interaction_with_its_poses(tmp_path: Path):
+    out = tmp_path / "run"
+    explore(ExploreConfig(agent="random", steps=3, save_frames=False), out)
+    result = runner.invoke(app, ["runs", "steps", str(out)])
+    assert result.exit_code == 0, result.output
+    records = [json.loads(line) for line in result.output.splitlines()]
+    with RunStore.open(out / "run.sqlite") as store:
+        steps = list(store.steps())
+    assert [r["step"] for r in records] == [s.step for s in steps] == [0, 1, 2]
+    for record, step in zip(records, steps, strict=True):
+        assert set(record["poses"]) == set(step.poses) and step.poses
+        for name, pose in step.poses.items():
+            assert record["poses"][name] == {
+                "position": list(pose.position), "orientation": list(pose.orientation), "extent": list(pose.extent)
+            }  # fmt: skip
+    missing = runner.invoke(app, ["runs", "steps", str(tmp_path / "nothing")])
+    assert missing.exit_code == 2 and "no run store" in missing.output and "Traceback" not in missing.output

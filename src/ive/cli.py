@@ -98,7 +98,6 @@ def explore(
     try:
         if resume is not None:
             config = ExploreConfig.load(resume / "config.json")
-            target = resume
         else:
             config = ExploreConfig(
                 preset=None if preset in (None, "none") else preset,
@@ -319,10 +318,11 @@ def report_command(
 @runs_app.command("steps")
 def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore`.")]) -> None:
     """Print a run's interactions as JSON lines (step, episode, graphs, poses, skills, outcomes)."""
+    from ive.runs.explore import STORE_FILE
     from ive.runs.store import RunStore, RunStoreError
 
     try:
-        store = RunStore.open(run_dir / "run.sqlite")
+        store = RunStore.open(run_dir / STORE_FILE)
     except RunStoreError as error:
         _fail(str(error))
     with store:
@@ -333,10 +333,7 @@ def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory wri
                 "cycle": step.cycle,
                 "agent_graph": step.agent_graph,
                 "eval_graph": step.eval_graph,
-                "poses": {
-                    name: {"position": p.position, "orientation": p.orientation, "extent": p.extent}
-                    for name, p in step.poses.items()
-                },
+                "poses": {name: pose.to_dict() for name, pose in step.poses.items()},
                 "skills": [step.skill],
                 "outcomes": [step.outcome],
                 "action": step.action_key,
