@@ -44,9 +44,9 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from ive.runs.config import RL_AGENTS, ConfigError, ExploreConfig  # noqa: E402
 from ive.runs.explore import CONFIG_FILE, STORE_FILE, Progress, explore, resume  # noqa: E402
+from ive.runs.summary import read_metrics  # noqa: E402
 
 COMPARISON_FILE = "comparison.json"
-METRICS_FILE = "metrics.json"
 TOKEN_FILE = ".compare-token"
 """Written into OUT by the driver: a Ray worker that can read it shares the driver's filesystem."""
 
@@ -263,13 +263,9 @@ def run_state(out: Path, config: ExploreConfig) -> str:
             raise CompareError(
                 f"{out} holds a run with {changed}, not this comparison's; use another --out or remove it"
             )
-    metrics = out / METRICS_FILE
-    if metrics.is_file():
-        try:
-            if json.loads(metrics.read_text()).get("interactions") == config.steps:
-                return "complete"
-        except json.JSONDecodeError:
-            pass
+    metrics = read_metrics(out)
+    if metrics is not None and metrics.get("interactions") == config.steps:
+        return "complete"
     return "partial"
 
 
@@ -744,13 +740,9 @@ def load_run_metrics(runs: Iterable[tuple[str, int, Path]]) -> dict[Path, dict[s
     """Each run's metrics.json by run directory; runs without a file, or with an unreadable one, are left out."""
     loaded: dict[Path, dict[str, Any]] = {}
     for _, _, run_dir in runs:
-        metrics_path = Path(run_dir) / METRICS_FILE
-        if not metrics_path.is_file():
-            continue
-        try:
-            loaded[Path(run_dir)] = json.loads(metrics_path.read_text())
-        except json.JSONDecodeError:
-            continue
+        metrics = read_metrics(Path(run_dir))
+        if metrics is not None:
+            loaded[Path(run_dir)] = metrics
     return loaded
 
 

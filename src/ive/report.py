@@ -46,7 +46,7 @@ from ive.compare import (
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.explore import CONFIG_FILE, STORE_FILE
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, StepRecord
-from ive.runs.summary import compute_metrics, plot_entropy, plot_growth
+from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics
 from ive.scene.graph import SceneGraph, SceneGraphError
 
 REPORT_FILE = "report.html"
@@ -247,20 +247,14 @@ def _read_run(out: Path) -> _Run:
         cycles = tuple(store.cycles())
         steps = tuple(store.steps())
         calls = tuple(store.model_calls())
-        metrics = None
-        metrics_path = out / "metrics.json"
-        if metrics_path.is_file():
-            try:
-                metrics = json.loads(metrics_path.read_text())
-            except json.JSONDecodeError:
-                metrics = None
-        if metrics is None and steps and config is not None:
-            metrics = compute_metrics(store, config)  # an interrupted run: its metrics so far
+        metrics = read_metrics(out)
+        if metrics is None and steps and config is not None:  # an interrupted run: its metrics so far
+            metrics = metrics_of(config, steps, cycles, episodes, store.call_totals())
     complete = (
         metrics is not None
         and config is not None
         and metrics.get("interactions") == config.steps
-        and (out / "metrics.json").is_file()
+        and (out / METRICS_FILE).is_file()
     )
     return _Run(out, config, meta, episodes, cycles, steps, calls, metrics, complete)
 

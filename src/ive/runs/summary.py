@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from ive.metrics import Interaction, state_entropy, summarize, visited_states  # noqa: E402
 from ive.runs.config import ExploreConfig  # noqa: E402
-from ive.runs.store import EpisodeRecord, RunStore, StepRecord  # noqa: E402
+from ive.runs.store import CycleRecord, EpisodeRecord, RunStore, StepRecord  # noqa: E402
 from ive.scene.graph import SceneGraph  # noqa: E402
 
 METRICS_FILE = "metrics.json"
@@ -49,18 +49,29 @@ def entropy_curve(interactions: list[Interaction]) -> list[float]:
 
 
 def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
-    steps = list(store.steps())
-    cycles = list(store.cycles())
-    interactions = interactions_of(steps, store.episodes())
+    """The metrics of the run in `store` (see `metrics_of`)."""
+    return metrics_of(config, list(store.steps()), list(store.cycles()), list(store.episodes()), store.call_totals())
+
+
+def metrics_of(
+    config: ExploreConfig,
+    steps: Sequence[StepRecord],
+    cycles: Sequence[CycleRecord],
+    episodes: Sequence[EpisodeRecord],
+    call_totals: Mapping[str, Any],
+) -> dict[str, Any]:
+    """The metrics of a run from its records (for a caller that has read them already): Appendix A on the
+    evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals."""
+    interactions = interactions_of(steps, episodes)
     if not interactions:
         raise ValueError("the run has no interactions yet: nothing to summarise")
     summary = summarize(interactions).to_dict()
     seen: set[SceneGraph] = set()
-    episodes: set[int] = set()
+    started: set[int] = set()
     new = 0  # interactions that led to a graph never visited before (episode starts count as visited)
     for interaction in interactions:
-        if interaction.episode not in episodes:
-            episodes.add(interaction.episode)
+        if interaction.episode not in started:
+            started.add(interaction.episode)
             seen.add(interaction.state)
         new += interaction.next_state not in seen
         seen.add(interaction.next_state)
@@ -86,7 +97,7 @@ def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
         "wall_s": wall,
         "seconds_per_interaction": wall / len(steps),
         "seconds_by_phase": dict(phases),
-        **store.call_totals(),
+        **call_totals,
     }
 
 
