@@ -89,7 +89,7 @@ def explore(
     """
     from ive.models.base import ModelError
     from ive.runs.config import ConfigError, ExploreConfig
-    from ive.runs.explore import RunError
+    from ive.runs.explore import CONFIG_FILE, RunError
     from ive.runs.explore import explore as run_explore
     from ive.runs.explore import resume as run_resume
     from ive.runs.store import RunStoreError
@@ -97,7 +97,7 @@ def explore(
     target = resume
     try:
         if resume is not None:
-            config = ExploreConfig.load(resume / "config.json")
+            config = ExploreConfig.load(resume / CONFIG_FILE)
         else:
             config = ExploreConfig(
                 preset=None if preset in (None, "none") else preset,

@@ -169,11 +169,6 @@ def method_dirname(method: str) -> str:
     return name
 
 
-def needs_rl_extra(methods: Iterable[str]) -> list[str]:
-    """The methods among `methods` that are RL baselines (they need the extra `rl`)."""
-    return [m for m in methods if method_overrides(m).get("agent") in RL_AGENTS]
-
-
 # --- jobs ------------------------------------------------------------------------------------------
 
 
