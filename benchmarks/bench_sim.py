@@ -22,9 +22,9 @@ from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
-import pybullet as p
 
 from ive.sim import PhysicsConfig, TabletopEnv
+from ive.sim._bullet import pybullet as p
 from ive.sim.bodies import set_asleep
 from ive.sim.env import DEFAULT_PHYSICS
 
