@@ -157,6 +157,15 @@ def test_perceiving_the_same_observation_again_reuses_its_perception():
     assert perceive(again).geometry("block").pixel_count == first.geometry("block").pixel_count
 
 
+def test_a_shared_perception_cannot_be_written_in_place():
+    perception = perceive(render({"block": BLOCK}))
+    block = perception.geometry("block")
+    for array in (perception.points, perception.ground, perception.in_workspace, block.mask, block.points):
+        with pytest.raises(ValueError, match="read-only"):
+            array[...] = 0
+    assert perception.free_space().flags.writeable  # what callers derive from it is theirs to change
+
+
 # --- the agent's relations ----------------------------------------------------------------------------
 
 

@@ -152,8 +152,18 @@ def perceive(observation: Observation, workspace: Workspace = DEFAULT_WORKSPACE,
     perceived = _PERCEIVED.setdefault(observation, {})
     key = (workspace, view)
     if key not in perceived:
-        perceived[key] = _measure(observation, workspace, view)
+        perceived[key] = _read_only(_measure(observation, workspace, view))
     return perceived[key]
+
+
+def _read_only(perception: Perception) -> Perception:
+    """`perception` with its arrays marked read-only: it is shared, so a write in place would be a bug."""
+    arrays = [perception.points, perception.ground, perception.in_workspace]
+    for geometry in perception.objects.values():
+        arrays.extend(value for value in vars(geometry).values() if isinstance(value, np.ndarray))
+    for array in arrays:
+        array.flags.writeable = False
+    return perception
 
 
 def _measure(observation: Observation, workspace: Workspace, view: str) -> Perception:
