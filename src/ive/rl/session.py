@@ -275,22 +275,14 @@ class RLSession:
         previous = next((s for s in steps if s.step == start - 1), None)
         size = self.settings.image_size
         layout = None
-        carried: np.ndarray | None = None  # `previous.poses` rendered, since the last reset of the layout
         for step in lost:
             action = step.outcome.get("action")
             if step.episode != layout:
                 self.env.reset(episodes[step.episode].seed)  # the episode's objects (random scenes differ)
                 layout = step.episode
-                carried = None
             same_episode = previous is not None and previous.episode == step.episode
-            if not same_episode:
-                obs = self._render(episodes[step.episode].poses, size)
-            elif carried is not None:
-                obs = carried  # the same poses in the same layout render the same image
-            else:
-                obs = self._render(previous.poses, size)
+            obs = self._render(previous.poses if same_episode else episodes[step.episode].poses, size)
             next_obs = self._render(step.poses, size)
-            carried = next_obs
             previous = step
             if action is None:
                 continue
