@@ -27,6 +27,7 @@ import pytest
 pytest.importorskip("llama_cpp", reason="llama-cpp-python (extra 'local') is not installed: pip install '.[local]'")
 
 from ive.agent import ExplorerContext, ModuleFailed, Proposal, VLMExplorer  # noqa: E402
+from ive.agent.grammar import explorer_grammar, verifier_grammar  # noqa: E402
 from ive.agent.parsing import ReplyParseError, parse_explorer_reply  # noqa: E402
 from ive.models import (  # noqa: E402
     CallLog,
@@ -34,8 +35,6 @@ from ive.models import (  # noqa: E402
     LlamaCppChatModel,
     Message,
     OpenAIChatModel,
-    explorer_grammar,
-    verifier_grammar,
 )
 from ive.scene.graph import Relation, SceneGraph  # noqa: E402
 from ive.tools import DEFAULT_TOOLS, parse_skills  # noqa: E402

@@ -20,10 +20,18 @@ import pytest
 from PIL import Image
 
 from ive.agent.conversation import Conversation
+from ive.agent.grammar import (
+    PAPER_SKILL_FORMS,
+    SkillForm,
+    describer_grammar,
+    explorer_grammar,
+    skill_forms_of,
+    skill_grammar,
+    verifier_grammar,
+)
 from ive.agent.parsing import ReplyParseError
 from ive.agent.types import ModuleFailed
 from ive.models import (
-    PAPER_SKILL_FORMS,
     BackendSpec,
     CachedChatModel,
     CallLog,
@@ -39,19 +47,13 @@ from ive.models import (
     ModelSpecError,
     OpenAIChatModel,
     ReplayMissError,
-    SkillForm,
     Usage,
     accepts_grammar,
     default_spec,
-    describer_grammar,
     estimate_cost,
-    explorer_grammar,
     from_spec,
     parse_spec,
     request_key,
-    skill_forms_of,
-    skill_grammar,
-    verifier_grammar,
 )
 from ive.models.cache import CACHE_FILENAME
 from ive.tools import DEFAULT_TOOLS, parse_skills

@@ -403,7 +403,8 @@ def build_loop(config: ExploreConfig, env: TabletopEnv, memory: Memory, out: Pat
     model = open_model(config, out) if config.model else None
     if model is not None:
         from ive.agent import VLMDescriber, VLMVerifier
-        from ive.models import accepts_grammar, describer_grammar, explorer_grammar, verifier_grammar
+        from ive.agent.grammar import describer_grammar, explorer_grammar, verifier_grammar
+        from ive.models import accepts_grammar
         from ive.sim import grid_overlay
 
         constrained = accepts_grammar(model)
