@@ -9,6 +9,9 @@ import json
 import os
 import signal
 import statistics
+import subprocess
+import sys
+import textwrap
 import time
 import xml.etree.ElementTree as ElementTree
 from dataclasses import replace
@@ -18,7 +21,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-import ive.compare as compare_module
+import ive.compare.jobs as compare_jobs
 from ive.compare import (
     COSTS,
     FAILED,
@@ -152,6 +155,42 @@ def test_figures_are_written_as_png_and_svg_with_one_colour_per_method(compariso
         assert colour_pixels(out / f"{stem}.png", TAB_ORANGE) > 300
 
 
+DRAW_IN_A_NOTEBOOK = textwrap.dedent(
+    """
+    import sys
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("pdf")  # the backend a notebook chose before importing ive
+    import ive.compare
+    import ive.runs.summary
+
+    assert "matplotlib.pyplot" not in sys.modules, "importing ive imported pyplot"
+    out = Path(sys.argv[1])
+    ive.runs.summary.plot_growth({"method": "ive", "seed": 0, "growth_curve": [1, 2, 2, 3]}, out / "run-growth.png")
+    stats = {key: ive.compare.Stat(1.0, 0.5, 2) for key in ive.compare.METRICS}
+    costs = {key: ive.compare.Stat(None, None, 0) for key in ive.compare.COSTS}
+    curves = ((1.0, 2.0, 3.0), (1.0, 2.0, 2.0))
+    summary = ive.compare.MethodSummary("ive", (0, 1), stats, costs, {}, curves, curves)
+    assert len(ive.compare.plot_comparison([summary], out)) == 6
+    assert "matplotlib.pyplot" not in sys.modules, "drawing imported pyplot"
+    print(matplotlib.get_backend())
+    """
+)
+
+
+def test_importing_ive_and_drawing_leave_a_notebooks_matplotlib_backend_alone(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
+    done = subprocess.run(
+        [sys.executable, "-c", DRAW_IN_A_NOTEBOOK, str(tmp_path)], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "pdf"
+    figures = {f"{stem}.{suffix}" for stem in ("growth", "entropy", "bars") for suffix in ("png", "svg")}
+    assert {path.name for path in tmp_path.iterdir()} == {"run-growth.png", *figures}
+
+
 def test_a_rerun_skips_the_finished_jobs(comparison):
     out, first, _, first_seconds = comparison
     stores = {p: p.stat().st_mtime_ns for p in out.glob("*/seed*/run.sqlite")}
@@ -170,13 +209,13 @@ def test_a_rerun_skips_the_finished_jobs(comparison):
 def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
     out, *_ = comparison
     looked: list[Path] = []
-    real_run_state = compare_module.run_state
+    real_run_state = compare_jobs.run_state
 
     def counting(run_dir, config):
         looked.append(Path(run_dir))
         return real_run_state(run_dir, config)
 
-    monkeypatch.setattr(compare_module, "run_state", counting)
+    monkeypatch.setattr(compare_jobs, "run_state", counting)
     again = compare(METHODS, 2, STEPS, "vima5", out, workers=0)
     assert {job.status for job in again.jobs} == {SKIPPED}
     assert sorted(looked) == sorted(out / method / f"seed{seed}" for method in METHODS for seed in (0, 1))

@@ -13,15 +13,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from ive.metrics import Interaction, state_entropy, summarize, visited_states  # noqa: E402
-from ive.runs.config import ExploreConfig  # noqa: E402
-from ive.runs.store import CycleRecord, EpisodeRecord, RunStore, StepRecord  # noqa: E402
-from ive.scene.graph import SceneGraph  # noqa: E402
+from ive.metrics import Interaction, state_entropy, summarize, visited_states
+from ive.runs.config import ExploreConfig
+from ive.runs.store import CycleRecord, EpisodeRecord, RunStore, StepRecord
+from ive.scene.graph import SceneGraph
 
 METRICS_FILE = "metrics.json"
 """The run's metrics, in its run directory (`write_metrics`, `read_metrics`)."""
@@ -135,8 +130,11 @@ def plot_entropy(metrics: dict[str, Any], path: Path) -> Path:
 
 
 def _plot_curve(curve: Sequence[float], ylabel: str, title: str, colour: str, label: str, path: Path) -> Path:
-    """One curve over interactions 1..n, saved as a small PNG."""
-    figure, axes = plt.subplots(figsize=(5, 3.2), dpi=120)
+    """One curve over interactions 1..n, saved as a small PNG (on a `Figure` of its own: no pyplot, no backend)."""
+    from matplotlib.figure import Figure  # here, not at import: importing ive loads no matplotlib
+
+    figure = Figure(figsize=(5, 3.2), dpi=120)
+    axes = figure.subplots()
     axes.plot(range(1, len(curve) + 1), curve, color=colour, label=label)
     axes.set_xlabel("interactions")
     axes.set_ylabel(ylabel)
@@ -145,5 +143,4 @@ def _plot_curve(curve: Sequence[float], ylabel: str, title: str, colour: str, la
     axes.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path)
-    plt.close(figure)
     return path

@@ -1,0 +1,193 @@
+"""A comparison's numbers, each method's Appendix A metrics, costs and curves over its seeds and their ratios to
+the baselines, read from the run directories; this module knows nothing of how runs are scheduled, tables or figures.
+
+The metrics are those each run wrote to its metrics.json (`ive.runs.summary`); a run without one is
+unfinished and left out of the aggregate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ive.runs.summary import read_metrics
+
+from .jobs import FAILED, RANDOM_METHOD, RL_METHODS, CompareError, JobResult
+
+COMPARISON_FILE = "comparison.json"
+"""The comparison's record in OUT: its settings and each job's status, rewritten as jobs finish."""
+
+METRICS: dict[str, str] = {
+    "unique_scene_graphs": "unique scene graphs",
+    "state_entropy": "entropy",
+    "information_gain": "information gain",
+    "empowerment": "empowerment",
+}
+"""The Appendix A metrics the table and the bars report (entropies in nats), in the paper's order."""
+
+COSTS: dict[str, str] = {
+    "model_calls": "model calls",
+    "prompt_tokens": "prompt tokens",
+    "completion_tokens": "completion tokens",
+    "cost_usd": "cost (USD)",
+    "seconds_per_interaction": "s / interaction",
+}
+"""What a method costs per run: the model backend's accounting and the wall clock."""
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Mean and sample standard deviation over seeds (`sd` is None with fewer than two values)."""
+
+    mean: float | None
+    sd: float | None
+    n: int
+
+    @classmethod
+    def of(cls, values: Iterable[float | None]) -> Stat:
+        present = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+        if not present:
+            return cls(None, None, 0)
+        sd = float(np.std(present, ddof=1)) if len(present) > 1 else None
+        return cls(float(np.mean(present)), sd, len(present))
+
+
+@dataclass(frozen=True)
+class MethodSummary:
+    """One method over its finished seeds: the metrics, their ratios to the baselines, costs and curves.
+
+    `ratios[reference][metric]` is the ratio of means (None when the reference's mean is 0 or missing).
+    """
+
+    method: str
+    seeds: tuple[int, ...]
+    metrics: Mapping[str, Stat]
+    costs: Mapping[str, Stat]
+    ratios: Mapping[str, Mapping[str, float | None]]
+    growth_curves: tuple[tuple[float, ...], ...]
+    entropy_curves: tuple[tuple[float, ...], ...]
+
+    @property
+    def runs(self) -> int:
+        return len(self.seeds)
+
+
+@dataclass(frozen=True)
+class ComparisonResult:
+    """A comparison directory after `compare`: what became of each job, the summaries and the files written."""
+
+    out: Path
+    jobs: tuple[JobResult, ...]
+    summaries: tuple[MethodSummary, ...]
+    table_md: Path
+    table_csv: Path
+    figures: tuple[Path, ...]
+
+    @property
+    def failed(self) -> tuple[JobResult, ...]:
+        return tuple(job for job in self.jobs if job.status == FAILED)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A comparison directory as `comparison.json` describes it: its settings and each job's record."""
+
+    out: Path
+    methods: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int
+    preset: str | None
+    episode_length: int
+    backend: str
+    jobs: tuple[dict[str, Any], ...]
+    header: Mapping[str, Any]
+
+    def run_dirs(self) -> list[tuple[str, int, Path]]:
+        return [(job["method"], int(job["seed"]), self.out / job["dir"]) for job in self.jobs]
+
+
+def load_comparison(out: Path) -> Comparison:
+    """Read `out/comparison.json`; raises CompareError when `out` is not a comparison directory."""
+    path = Path(out) / COMPARISON_FILE
+    if not path.is_file():
+        raise CompareError(f"no {COMPARISON_FILE} in {out}: is it a directory written by `ive compare`?")
+    try:
+        record = json.loads(path.read_text())
+        return Comparison(
+            out=Path(out),
+            methods=tuple(record["methods"]),
+            seeds=tuple(record["seeds"]),
+            steps=int(record["steps"]),
+            preset=record.get("preset"),
+            episode_length=int(record.get("episode_length", 100)),
+            backend=record.get("backend", "process"),
+            jobs=tuple(record["jobs"]),
+            header={k: v for k, v in record.items() if k != "jobs"},
+        )
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+        raise CompareError(f"{path} is not a readable comparison record: {error}") from None
+
+
+def summarize_comparison(out: Path) -> tuple[Comparison, list[MethodSummary]]:
+    """The comparison in `out` and its per-method summaries, recomputed from the run directories."""
+    comparison = load_comparison(out)
+    return comparison, summarize_runs(comparison.run_dirs(), comparison.methods)
+
+
+def summarize_runs(runs: Sequence[tuple[str, int, Path]], methods: Sequence[str]) -> list[MethodSummary]:
+    """Aggregate the finished runs (those with metrics.json) of each method over its seeds."""
+    return summarize_metrics(runs, load_run_metrics(runs), methods)
+
+
+def load_run_metrics(runs: Iterable[tuple[str, int, Path]]) -> dict[Path, dict[str, Any]]:
+    """Each run's metrics.json by run directory; runs without a file, or with an unreadable one, are left out."""
+    loaded: dict[Path, dict[str, Any]] = {}
+    for _, _, run_dir in runs:
+        metrics = read_metrics(Path(run_dir))
+        if metrics is not None:
+            loaded[Path(run_dir)] = metrics
+    return loaded
+
+
+def summarize_metrics(
+    runs: Sequence[tuple[str, int, Path]], metrics: Mapping[Path, Mapping[str, Any]], methods: Sequence[str]
+) -> list[MethodSummary]:
+    """`summarize_runs` from metrics already read (`load_run_metrics`): runs missing from `metrics` are unfinished."""
+    by_method: dict[str, list[tuple[int, Mapping[str, Any]]]] = {m: [] for m in methods}
+    for method, seed, run_dir in runs:
+        if Path(run_dir) in metrics:
+            by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)]))
+    summaries = []
+    for method, records in by_method.items():
+        records.sort(key=lambda item: item[0])
+        values = [r for _, r in records]
+        stats = {key: Stat.of(r.get(key) for r in values) for key in METRICS}
+        costs = {key: Stat.of(r.get(key) for r in values) for key in COSTS}
+        growth = tuple(tuple(float(x) for x in r.get("growth_curve", [])) for r in values)
+        entropy = tuple(tuple(float(x) for x in r.get("entropy_curve", [])) for r in values)
+        summaries.append(MethodSummary(method, tuple(s for s, _ in records), stats, costs, {}, growth, entropy))
+    by_name = {s.method: s for s in summaries}
+    references = [by_name[method] for method in references_of(summaries)]
+    return [replace(s, ratios={ref.method: _ratios(s, ref) for ref in references}) for s in summaries]
+
+
+def _ratios(summary: MethodSummary, reference: MethodSummary) -> dict[str, float | None]:
+    return {key: _ratio(summary.metrics[key].mean, reference.metrics[key].mean) for key in METRICS}
+
+
+def _ratio(value: float | None, reference: float | None) -> float | None:
+    if value is None or reference is None or reference == 0:
+        return None
+    return value / reference
+
+
+def references_of(summaries: Sequence[MethodSummary]) -> list[str]:
+    """The baselines the ratios are taken to: the random tool selector and the RL baselines, where run."""
+    present = {s.method for s in summaries if s.runs}
+    return [m for m in (RANDOM_METHOD, *RL_METHODS) if m in present]

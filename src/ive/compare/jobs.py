@@ -1,0 +1,371 @@
+"""A comparison's jobs, one (method, seed) run each, from the method names and seeds `ive compare` parses to the
+run they make; this module knows nothing of where a job runs (pool or Ray), aggregates, tables or figures.
+
+Every (method, seed) pair is one job that writes only its own run directory, `OUT/<method>/seed<k>/`,
+so jobs run in any order and a job that finds its run complete skips it, one that finds it partial
+resumes it. How a run explores is `ive.runs.explore`'s business.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import io
+import re
+import shutil
+import tarfile
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ive.runs.config import RL_AGENTS, ConfigError, ExploreConfig
+from ive.runs.explore import CONFIG_FILE, STORE_FILE, Progress, explore, resume
+from ive.runs.summary import read_metrics
+
+TOKEN_FILE = ".compare-token"
+"""Written into OUT by the driver: a Ray worker that can read it shares the driver's filesystem."""
+
+METHODS: dict[str, dict[str, Any]] = {
+    "ive": {},
+    "random": {"agent": "random"},
+    "no-memory": {"use_memory": False},
+    "no-verifier": {"use_verifier": False},
+    "rule": {"explorer": "rule"},
+    "sac-rnd": {"agent": "sac-rnd"},
+    "sac-re3": {"agent": "sac-re3"},
+}
+"""The paper's methods and ablations, as the `ExploreConfig` fields that make them."""
+
+RANDOM_METHOD = "random"
+RL_METHODS = RL_AGENTS
+
+SKIPPED, RAN, RESUMED, FAILED, RUNNING, PENDING = "skipped", "ran", "resumed", "failed", "running", "pending"
+"""Job statuses: finished before this call, run now, continued now, failed; and the two in-between ones."""
+
+
+class CompareError(ValueError):
+    """A comparison that cannot start: a bad method name, a missing extra, or an OUT that holds other runs."""
+
+
+# --- methods ---------------------------------------------------------------------------------------
+
+
+def method_overrides(method: str) -> dict[str, Any]:
+    """The `ExploreConfig` fields that make `method`: `ive`, `random`, `no-memory`, `rule`, `sac-rnd`, ...
+
+    Ablations combine with `+` (`no-memory+no-verifier`), as `ExploreConfig.method` writes them; a
+    model backend follows `@` (`ive@gpt-4o`, `ive@ollama:qwen2.5vl`, `rule@replay:DIR`).
+    """
+    name, at, model = method.strip().partition("@")
+    parts = [p.strip() for p in name.split("+")]
+    overrides: dict[str, Any] = {}
+    for part in parts:
+        if part not in METHODS:
+            raise CompareError(f"unknown method {part!r} in {method!r}; expected one of {', '.join(METHODS)}")
+        overrides.update(METHODS[part])
+    agent = overrides.get("agent", "ive")
+    if agent != "ive" and len(parts) > 1:
+        raise CompareError(f"{agent!r} combines with no ablation; got {method!r}")
+    if at:
+        if not model.strip():
+            raise CompareError(f"{method!r} names no model after '@' (e.g. ive@gpt-4o)")
+        if agent != "ive":
+            raise CompareError(f"{agent!r} uses no model; only the IVE loop and its ablations take '@MODEL'")
+        from ive.models import parse_spec
+        from ive.models.specs import ModelSpecError
+
+        try:
+            parse_spec(model.strip())
+        except ModelSpecError as error:
+            raise CompareError(f"{method}: {error}") from None
+        overrides["model"] = model.strip()
+    return overrides
+
+
+def parse_methods(text: str) -> list[str]:
+    """`--methods` as a list: comma-separated names, where a `,mmproj=` inside a llama.cpp spec is no separator."""
+    methods: list[str] = []
+    for piece in text.split(","):
+        piece = piece.strip()
+        if piece.startswith("mmproj=") and methods:
+            methods[-1] += "," + piece
+        elif piece:
+            methods.append(piece)
+    if not methods:
+        raise CompareError(f"no method in {text!r}; e.g. --methods ive,random,no-memory")
+    return methods
+
+
+def parse_seeds(text: str) -> int | list[int]:
+    """`--seeds` as `compare` takes it: `3` is seeds 0, 1, 2; `0,4,7` those seeds; `5-9` seeds 5 to 9."""
+    text = text.strip()
+    try:
+        if "," in text:
+            return [int(s) for s in text.split(",") if s.strip()]
+        if "-" in text[1:]:
+            low, high = (int(s) for s in text.split("-", 1))
+            if high < low:
+                raise CompareError(f"seed range {text!r} runs backwards")
+            return list(range(low, high + 1))
+        count = int(text)
+    except ValueError:
+        raise CompareError(f"--seeds takes a count (3), a list (0,4,7) or a range (5-9); got {text!r}") from None
+    if count < 1:
+        raise CompareError(f"--seeds needs at least one seed, got {count}")
+    return count
+
+
+def method_dirname(method: str) -> str:
+    """A directory name for `method`: `@` becomes `--`, `:` and `/` and anything unsafe become `_`.
+
+    Names longer than 80 characters (long replay paths) are cut and get a hash of the full name.
+    """
+    name = method.strip().replace("@", "--")
+    name = re.sub(r"[^A-Za-z0-9._+\-]", "_", name).strip("._") or "method"
+    if len(name) > 80:
+        name = f"{name[:70]}-{hashlib.sha1(method.encode()).hexdigest()[:8]}"
+    return name
+
+
+# --- jobs ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Job:
+    """One (method, seed) run: the config it runs and the directory it alone writes.
+
+    `root` and `token` let a Ray worker tell whether it sees the driver's filesystem; `archive` is
+    a partial run directory (tar.gz) shipped to a worker that does not. `state` is what `plan_jobs`
+    found in `out` (`complete`, `partial` or `new`, as `run_state` says); `run_job` looks again.
+    """
+
+    method: str
+    seed: int
+    out: str
+    config: dict[str, Any]
+    root: str = ""
+    token: str = ""
+    archive: bytes | None = field(default=None, repr=False)
+    state: str = ""
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """What became of a job: its status (`skipped`, `ran`, `resumed`, `failed`), error and seconds.
+
+    `archive` is the run directory (tar.gz) when the job ran on a machine that does not share the
+    driver's filesystem; the driver unpacks it into `out`.
+    """
+
+    method: str
+    seed: int
+    out: str
+    status: str
+    error: str = ""
+    seconds: float = 0.0
+    archive: bytes | None = field(default=None, repr=False)
+
+    def to_dict(self, root: Path | None = None) -> dict[str, Any]:
+        out = Path(self.out)
+        if root is not None and out.is_relative_to(root):
+            out = out.relative_to(root)
+        return {
+            "method": self.method,
+            "seed": self.seed,
+            "dir": str(out),
+            "status": self.status,
+            "error": self.error,
+            "seconds": round(self.seconds, 3),
+        }
+
+
+@dataclass(frozen=True)
+class JobUpdate:
+    """A job's progress, for progress bars: status (`pending`, `running`, `skipped`, `ran`, `resumed`,
+    `failed`), interactions done of `total`, and the error of a failed job."""
+
+    method: str
+    seed: int
+    status: str
+    step: int = 0
+    total: int = 0
+    error: str = ""
+
+
+OnJobUpdate = Callable[[JobUpdate], None]
+
+
+def run_state(out: Path, config: ExploreConfig) -> str:
+    """`complete`, `partial` (a store but no finished metrics) or `new`.
+
+    Raises:
+        CompareError: when `out` holds a run of another configuration (frames aside).
+    """
+    if not (out / STORE_FILE).exists():
+        return "new"
+    if (out / CONFIG_FILE).is_file():
+        try:
+            existing = ExploreConfig.load(out / CONFIG_FILE)
+        except ConfigError as error:
+            raise CompareError(f"{out} holds an unreadable run: {error}") from None
+        mine, theirs = config.to_dict(), existing.to_dict()
+        mine.pop("save_frames")
+        theirs.pop("save_frames")
+        if mine != theirs:
+            changed = ", ".join(f"{k}={theirs[k]!r}" for k in mine if mine[k] != theirs[k])
+            raise CompareError(
+                f"{out} holds a run with {changed}, not this comparison's; use another --out or remove it"
+            )
+    metrics = read_metrics(out)
+    if metrics is not None and metrics.get("interactions") == config.steps:
+        return "complete"
+    return "partial"
+
+
+def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
+    """Run one job to completion (skip it if complete, resume it if partial); never raises on a run error.
+
+    The same function runs in a process pool and as a Ray task. Exceptions of the run become a
+    `failed` result with the error and the last lines of its traceback; KeyboardInterrupt passes.
+    """
+    config = ExploreConfig.from_dict(job.config)
+    shared = not job.token or _reads_token(Path(job.root), job.token)
+    out = Path(job.out) if shared else Path(tempfile.mkdtemp(prefix="ive-job-")) / "run"
+    if not shared and job.archive is not None:
+        _unpack(job.archive, out)
+    start = time.perf_counter()
+    status = FAILED
+    error = ""
+    try:
+        state = run_state(out, config)
+        if state == "complete":
+            status = SKIPPED
+        else:
+            total = config.steps
+
+            def on_progress(progress: Progress) -> None:
+                if report is not None:
+                    report(JobUpdate(job.method, job.seed, RUNNING, progress.step, total))
+
+            if state == "partial":
+                resume(out, on_progress)
+                status = RESUMED
+            else:
+                if report is not None:  # before the world is built, so the driver knows the job has started
+                    report(JobUpdate(job.method, job.seed, RUNNING, 0, total))
+                explore(config, out, on_progress)
+                status = RAN
+    except Exception as exc:
+        error = describe_error(exc)
+    seconds = time.perf_counter() - start
+    archive = None
+    if not shared:
+        archive = _pack(out) if out.exists() else None
+        shutil.rmtree(out.parent, ignore_errors=True)
+    return JobResult(job.method, job.seed, job.out, status, error, seconds, archive)
+
+
+def describe_error(exc: BaseException) -> str:
+    """A failed job's error: the exception in one line, then the last lines of its traceback."""
+    lines = traceback.format_exception(exc)
+    tail = "".join(lines[-6:]).strip()
+    return f"{type(exc).__name__}: {exc}\n{tail}"
+
+
+def _reads_token(root: Path, token: str) -> bool:
+    try:
+        return (root / TOKEN_FILE).read_text().strip() == token
+    except OSError:
+        return False
+
+
+def _pack(directory: Path) -> bytes:
+    """A run directory as tar.gz: the store's write-ahead log too (a killed run's last rows may be there only)."""
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as tar:
+        for path in sorted(directory.rglob("*")):
+            if path.is_file() and not path.name.endswith("-shm"):  # the shared-memory index is rebuilt on open
+                tar.add(path, arcname=str(path.relative_to(directory)))
+    return buffer.getvalue()
+
+
+def _unpack(archive: bytes, directory: Path) -> None:
+    directory.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(fileobj=io.BytesIO(archive), mode="r:gz") as tar:
+        tar.extractall(directory, filter="data")
+
+
+def receive_archive(result: JobResult) -> None:
+    """Put the run directory a remote job sent back in place of the driver's copy (which it extends)."""
+    if result.archive is None:
+        return
+    out = Path(result.out)
+    incoming = out.with_name(out.name + ".incoming")
+    shutil.rmtree(incoming, ignore_errors=True)
+    _unpack(result.archive, incoming)
+    shutil.rmtree(out, ignore_errors=True)
+    incoming.rename(out)
+
+
+def partial_archive(out: Path) -> bytes | None:
+    """The partial run directory `out` as tar.gz, for a worker that may not share this filesystem; None when no run."""
+    return _pack(out) if (out / STORE_FILE).exists() else None
+
+
+# --- planning ------------------------------------------------------------------------------------
+
+
+def plan_jobs(
+    methods: Sequence[str],
+    seeds: int | Sequence[int],
+    steps: int,
+    preset: str | None,
+    out: Path,
+    save_frames: bool = False,
+    episode_length: int = 100,
+    options: Mapping[str, Any] | None = None,
+    rl_pretrain_steps: int = 0,
+) -> list[Job]:
+    """Every (method, seed) job of a comparison, its config validated; raises CompareError before anything runs."""
+    if not methods:
+        raise CompareError("name at least one method (e.g. --methods ive,random)")
+    if len(set(methods)) != len(methods):
+        raise CompareError(f"a method is named twice in {', '.join(methods)}")
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    if not seed_list:
+        raise CompareError("name at least one seed")
+    if len(set(seed_list)) != len(seed_list):
+        raise CompareError(f"a seed is named twice in {seed_list}")
+    dirs: dict[str, str] = {}
+    dirnames: dict[str, str] = {}
+    for method in methods:
+        name = method_dirname(method)
+        if name in dirs:
+            raise CompareError(f"{method!r} and {dirs[name]!r} would share the directory {name!r}")
+        dirs[name] = method
+        dirnames[method] = name
+    method_fields = {method: method_overrides(method) for method in methods}
+    rl = [m for m in methods if method_fields[m].get("agent") in RL_AGENTS]
+    if rl and importlib.util.find_spec("torch") is None:
+        raise CompareError(f"{', '.join(rl)} need the extra 'rl': pip install 'ive[rl]'")
+    jobs = []
+    for method in methods:
+        overrides = method_fields[method]
+        if overrides.get("agent") in RL_AGENTS and rl_pretrain_steps:
+            overrides["pretrain_steps"] = rl_pretrain_steps
+        for seed in seed_list:
+            fields = {**(options or {}), **overrides}
+            fields.update(seed=seed, steps=steps, preset=preset, save_frames=save_frames)
+            fields["episode_length"] = episode_length
+            try:
+                config = ExploreConfig(**fields)
+            except (ConfigError, TypeError) as error:
+                raise CompareError(f"{method}: {error}") from None
+            run_dir = out / dirnames[method] / f"seed{seed}"
+            state = run_state(run_dir, config)  # raises on a run of another configuration
+            jobs.append(Job(method, seed, str(run_dir), config.to_dict(), root=str(out), state=state))
+    return jobs

@@ -1,0 +1,116 @@
+"""`compare()`, the one entry point that plans a comparison's jobs, runs them, keeps comparison.json current and
+writes the table and figures; this module wires the others and knows nothing of how a run explores or is drawn."""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from .aggregate import COMPARISON_FILE, ComparisonResult, summarize_runs
+from .executors import Tracker, run_local, run_ray
+from .jobs import (
+    PENDING,
+    SKIPPED,
+    TOKEN_FILE,
+    JobResult,
+    JobUpdate,
+    OnJobUpdate,
+    partial_archive,
+    plan_jobs,
+    run_job,
+)
+from .tables import write_tables
+
+
+def compare(
+    methods: Sequence[str],
+    seeds: int | Sequence[int],
+    steps: int,
+    preset: str | None = "vima5",
+    out: Path = Path("comparison"),
+    workers: int = 2,
+    use_ray: bool = False,
+    ray_address: str | None = None,
+    save_frames: bool = False,
+    episode_length: int = 100,
+    on_progress: OnJobUpdate | None = None,
+    options: Mapping[str, Any] | None = None,
+    rl_pretrain_steps: int = 0,
+) -> ComparisonResult:
+    """Run every (method, seed) pair into `out/<method>/seed<k>/`, then write the table and figures.
+
+    Complete runs are skipped and partial ones resumed, so calling this again resumes a comparison.
+    Jobs run in `workers` fresh processes (spawned: a script that calls this needs the usual
+    `if __name__ == "__main__":` guard), in this process one by one when `workers` is 0, or as Ray
+    tasks with `use_ray` (local Ray with `workers` CPUs, or the cluster at `ray_address`; the out
+    directory should be on a filesystem the cluster shares, else each finished run is shipped back).
+    `options` are further `ExploreConfig` fields shared by every run (`n_objects`, `tau`, ...);
+    `rl_pretrain_steps` applies to the RL baselines only. A failed job is recorded in
+    `out/comparison.json` with its error and leaves the other jobs be.
+    """
+    out = Path(out)
+    jobs = plan_jobs(methods, seeds, steps, preset, out, save_frames, episode_length, options, rl_pretrain_steps)
+    out.mkdir(parents=True, exist_ok=True)
+    header = {
+        "methods": list(methods),
+        "seeds": sorted({job.seed for job in jobs}),
+        "steps": steps,
+        "preset": preset,
+        "episode_length": episode_length,
+        "backend": "ray" if use_ray else "in-process" if workers <= 0 else f"process pool of {workers}",
+        "started": _now(),
+    }
+    dirs = {(job.method, job.seed): job for job in jobs}
+
+    def write(results: list[JobResult]) -> None:
+        known = {(r.method, r.seed): r for r in results}
+        records = []
+        for key, job in dirs.items():
+            result = known.get(key, JobResult(job.method, job.seed, job.out, PENDING))
+            records.append(result.to_dict(out))
+        _write_json(out / COMPARISON_FILE, {**header, "updated": _now(), "jobs": records})
+
+    tracker = Tracker(on_progress, write, steps)
+    write([])
+    to_run = []
+    for job in jobs:
+        if job.state == "complete":
+            tracker.finish(JobResult(job.method, job.seed, job.out, SKIPPED))
+        else:
+            tracker.update(JobUpdate(job.method, job.seed, PENDING, 0, steps))
+            to_run.append(job)
+    if to_run:
+        if use_ray:
+            token = uuid.uuid4().hex
+            (out / TOKEN_FILE).write_text(token + "\n")
+            to_run = [replace(job, token=token, archive=partial_archive(Path(job.out))) for job in to_run]
+            run_ray(to_run, workers, ray_address, tracker)
+        elif workers <= 0:
+            for job in to_run:  # in this process, one after another: for debugging and tests, no isolation
+                tracker.finish(run_job(job, tracker.update))
+        else:
+            run_local(to_run, workers, tracker)
+    results = tuple(tracker.results[(job.method, job.seed)] for job in jobs)
+    summaries = summarize_runs([(job.method, job.seed, Path(job.out)) for job in jobs], methods)
+    table_md, table_csv = write_tables(summaries, out, header, results)
+    from .figures import plot_comparison  # matplotlib loads when a comparison is drawn, not with ive.compare
+
+    figures = plot_comparison(summaries, out)
+    return ComparisonResult(out, results, tuple(summaries), table_md, table_csv, tuple(figures))
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _write_json(path: Path, record: Mapping[str, Any]) -> None:
+    """Write atomically, so a reader (or a killed driver) never sees half a file."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(record, indent=2) + "\n")
+    temporary.replace(path)
