@@ -54,8 +54,10 @@ from ive.models import (
     from_spec,
     parse_spec,
     request_key,
+    specs,
 )
 from ive.models.cache import CACHE_FILENAME
+from ive.models.specs import Backend, backends, build_openai_compatible, register_backend, spec_help
 from ive.tools import DEFAULT_TOOLS, parse_skills
 
 # --- a scripted OpenAI-compatible server on loopback ----------------------------------------------
@@ -582,6 +584,108 @@ def test_gpt_4o_is_the_default_only_with_a_key():
     assert default_spec({"OPENAI_API_KEY": "sk-x"}) == "gpt-4o"
     assert default_spec({"OPENAI_API_KEY": "  "}) is None
     assert default_spec({}) is None
+
+
+# --- registering a backend kind -------------------------------------------------------------------
+
+
+class EchoModel:
+    """A `ChatModel` that answers every request with its last message's text, after a prefix."""
+
+    def __init__(self, name: str, prefix: str = "") -> None:
+        self.model, self.prefix = name, prefix
+
+    @property
+    def name(self) -> str:
+        return self.model
+
+    def complete(self, request: ChatRequest) -> Completion:
+        return Completion(self.prefix + request.messages[-1].text, self.model)
+
+
+def build_echo(spec: BackendSpec, *, prefix: str = "") -> EchoModel:
+    return EchoModel(spec.model, prefix)
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    """The backend registry, restored after the test (registrations are process-wide)."""
+    monkeypatch.setattr(specs, "_BACKENDS", dict(specs._BACKENDS))
+    return specs
+
+
+def test_the_built_in_kinds_are_registered_backends():
+    kinds = backends()
+    assert list(kinds) == ["openai", "ollama", "vllm", "llama-server", "openai-compat", "llamacpp", "replay"]
+    assert (kinds["vllm"].grammar, kinds["llama-server"].grammar, kinds["ollama"].grammar) == ("vllm", "gbnf", None)
+    assert kinds["openai-compat"].needs_url and kinds["ollama"].default_url == "http://127.0.0.1:11434/v1"
+    assert (kinds["llamacpp"].takes, kinds["replay"].takes, kinds["openai"].takes) == ("path", "path", "server")
+    assert all(backend.describe() in spec_help() for backend in kinds.values())
+    assert spec_help() == specs.SPEC_HELP
+
+
+def test_a_registered_backend_kind_parses_builds_and_is_listed(registry):
+    register_backend(Backend("echo", build_echo, default_url="http://127.0.0.1:9999/v1", help="echoes the prompt"))
+    assert parse_spec("echo:parrot") == BackendSpec("echo", "parrot", "http://127.0.0.1:9999/v1")
+    assert parse_spec("echo:parrot:2@http://elsewhere:1/v1/") == BackendSpec(
+        "echo", "parrot:2", "http://elsewhere:1/v1"
+    )
+    assert str(parse_spec("echo:parrot")) == "echo:parrot"
+    model = from_spec("echo:parrot", prefix="you said: ")
+    assert isinstance(model, ChatModel) and model.name == "parrot"
+    assert model.complete(ChatRequest((Message("user", "hello"),))).text == "you said: hello"
+    assert "'echo:MODEL[@URL]' (echoes the prompt)" in spec_help()
+    with pytest.raises(ModelSpecError, match="unknown model backend 'claude'") as caught:
+        parse_spec("claude:opus")
+    assert "'echo:MODEL[@URL]'" in str(caught.value)
+    with pytest.raises(
+        ModelSpecError, match="option timeout does not apply to echo backend 'echo:parrot'; it takes prefix"
+    ):
+        from_spec("echo:parrot", timeout=3.0)
+
+
+def test_a_registered_path_kind_reads_a_path(registry, tmp_path):
+    register_backend(Backend("echo-file", lambda spec, **options: EchoModel(spec.model, **options), takes="path"))
+    assert parse_spec(f"echo-file:{tmp_path}") == BackendSpec("echo-file", str(tmp_path))
+    assert from_spec(f"echo-file:{tmp_path}").name == str(tmp_path)
+    assert "'echo-file:PATH'" in spec_help()
+    with pytest.raises(ModelSpecError, match="needs a path after 'echo-file:'"):
+        parse_spec("echo-file:")
+
+
+def test_a_new_openai_compatible_server_is_one_registration(registry, monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    register_backend(
+        Backend("lmstudio", build_openai_compatible, default_url="http://127.0.0.1:1234/v1", grammar="gbnf")
+    )
+    model = from_spec("lmstudio:qwen2.5-vl", timeout=3.0)
+    assert isinstance(model, OpenAIChatModel)
+    assert (model.base_url, model.grammar, model.timeout) == ("http://127.0.0.1:1234/v1", "gbnf", 3.0)
+
+
+def test_registering_a_kind_twice_is_a_value_error(registry):
+    register_backend(Backend("echo", build_echo))
+    with pytest.raises(ValueError, match="model backend 'echo' is registered already"):
+        register_backend(Backend("echo", build_echo))
+    with pytest.raises(ValueError, match="model backend 'ollama' is registered already"):
+        register_backend(Backend("ollama", build_echo))
+    assert backends()["ollama"].build is build_openai_compatible  # the first registration stands
+
+
+@pytest.mark.parametrize(
+    ("backend", "complaint"),
+    [
+        (dict(kind="my echo"), "letters, digits"),
+        (dict(kind="https"), "would read as a URL"),
+        (dict(kind="echo", takes="socket"), "takes must be 'server' or 'path'"),
+        (dict(kind="echo", takes="path", default_url="http://x/v1"), "takes a path, so it has no URL"),
+        (dict(kind="echo", default_url="http://x/v1", needs_url=True), "cannot need one"),
+        (dict(kind="echo", projector=True), "has no projector path"),
+    ],
+)
+def test_a_backend_that_cannot_be_read_is_refused(backend, complaint):
+    with pytest.raises(ValueError, match=complaint):
+        Backend(build=build_echo, **backend)
 
 
 # --- accounting -----------------------------------------------------------------------------------

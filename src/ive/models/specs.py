@@ -1,4 +1,5 @@
-"""Backend specs: the short strings a user or `ive compare` writes to name a model backend.
+"""Backend specs: the short strings a user or `ive compare` writes to name a model backend, and the
+registry of backend kinds they name.
 
 Grammar (``[...]`` optional)::
 
@@ -12,49 +13,39 @@ Grammar (``[...]`` optional)::
     replay:DIR_OR_FILE                   replay a recording: DIR/model_cache.sqlite, or the file itself
 
 Model ids may contain colons and slashes (``ollama:qwen2.5vl:7b``, ``vllm:Qwen/Qwen2.5-VL-7B-Instruct``);
-the URL follows the last ``@http://`` or ``@https://``. This module only parses specs and builds the
-backend; it knows nothing of what the backends are asked.
+the URL follows the last ``@http://`` or ``@https://``.
+
+Each kind is one `Backend` in a registry: how its spec reads (a server's ``MODEL[@URL]`` or a
+``PATH``), its default URL, how its server takes grammars, its help line, and the function that
+builds it. The built-in kinds are registered with `register_backend`, the same call outside code
+uses to add one::
+
+    register_backend(Backend("lmstudio", build_openai_compatible, default_url="http://127.0.0.1:1234/v1",
+                             help="LM Studio"))
+
+This module only parses specs and builds the backend; it knows nothing of what the backends are
+asked, and it imports a backend's SDK only when that backend is built.
 """
 
 from __future__ import annotations
 
 import inspect
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from .base import ChatModel, ModelError
 
-BackendKind = Literal["openai", "ollama", "vllm", "openai-compat", "llama-server", "llamacpp", "replay"]
-
-DEFAULT_URLS: dict[str, str] = {
-    "ollama": "http://127.0.0.1:11434/v1",
-    "vllm": "http://127.0.0.1:8000/v1",
-    "llama-server": "http://127.0.0.1:8080/v1",
-}
-"""Where each local server listens by default (``MODEL@URL`` overrides it)."""
-
-_GRAMMAR_MODES: dict[str, str | None] = {
-    "openai": None,
-    "ollama": None,  # Ollama takes JSON schemas only, no GBNF
-    "vllm": "vllm",
-    "openai-compat": None,
-    "llama-server": "gbnf",
-}
-
-SPEC_HELP = (
-    "expected one of: 'gpt-4o' or 'openai:MODEL' (needs OPENAI_API_KEY); 'ollama:MODEL[@URL]'; "
-    "'vllm:MODEL[@URL]'; 'llama-server:MODEL[@URL]' (llama.cpp / llama-cpp-python server, with grammars); "
-    "'openai-compat:MODEL@URL'; 'llamacpp:/path/model.gguf[,mmproj=/path/mmproj.gguf]' (in process, extra "
-    "'local'); 'replay:RUN_DIR' (or a recording's .sqlite file)"
-)
-
 DEFAULT_OPENAI_MODEL = "gpt-4o"
 """The model the paper uses, and the default when ``OPENAI_API_KEY`` is set."""
 
 _PROJECTOR = ",mmproj="
+_BARE_NAME_KIND = "openai"
+"""The kind a bare model name (``gpt-4o``) names."""
+_BARE_GGUF_KIND = "llamacpp"
+"""The kind a bare ``*.gguf`` path (or one with ``,mmproj=``) names."""
 
 
 class ModelSpecError(ModelError, ValueError):
@@ -66,19 +57,120 @@ class BackendSpec:
     """A parsed backend spec: which kind of backend, the model (id, GGUF path or recording), its
     server URL (servers only) and its multimodal projector (``llamacpp`` only)."""
 
-    kind: BackendKind
+    kind: str
     model: str
     base_url: str | None = None
     projector: str | None = None
 
     def __str__(self) -> str:
-        if self.kind == "llamacpp":
-            return f"llamacpp:{self.model}" + (f"{_PROJECTOR}{self.projector}" if self.projector else "")
-        if self.kind == "replay":
-            return f"replay:{self.model}"
-        if self.base_url is None or self.base_url == DEFAULT_URLS.get(self.kind):
+        backend = _BACKENDS.get(self.kind)
+        if backend is not None and backend.takes == "path":
+            return f"{self.kind}:{self.model}" + (f"{_PROJECTOR}{self.projector}" if self.projector else "")
+        if self.base_url is None or (backend is not None and self.base_url == backend.default_url):
             return f"{self.kind}:{self.model}"
         return f"{self.kind}:{self.model}@{self.base_url}"
+
+
+BuildBackend = Callable[..., ChatModel]
+"""``build(spec: BackendSpec, **options) -> ChatModel``: makes the backend a parsed spec names,
+with the caller's options (the backend's keyword arguments)."""
+
+
+@dataclass(frozen=True)
+class Backend:
+    """One kind of model backend: how its spec reads and how it is built.
+
+    Args:
+        kind: the spec prefix (``"ollama"`` in ``ollama:MODEL``); letters, digits, ``-`` and ``_``.
+        build: ``build(spec, **options) -> ChatModel``. It should import its SDK inside, so that
+            registering costs nothing. A build without ``**options`` gets a `ModelSpecError` for
+            an option it does not name, before it is called.
+        default_url: a server's URL when the spec gives none (``takes="server"`` only).
+        grammar: how the server takes a request's grammar (an ``OpenAIChatModel`` ``GrammarMode``:
+            ``"gbnf"``, ``"vllm"``...), the default of ``grammar=`` for `build_openai_compatible`.
+        needs_url: the spec must give ``@URL`` (a server with no default, ``openai-compat``).
+        takes: ``"server"``: ``KIND:MODEL[@URL]``; ``"path"``: ``KIND:PATH``, a file or directory.
+        projector: a path may be followed by ``,mmproj=PATH`` (``takes="path"`` only).
+        help: what the kind is, for the help line of every spec error (``"needs OPENAI_API_KEY"``).
+    """
+
+    kind: str
+    build: BuildBackend
+    default_url: str | None = None
+    grammar: str | None = None
+    needs_url: bool = False
+    takes: Literal["server", "path"] = "server"
+    projector: bool = False
+    help: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.kind or not self.kind.replace("-", "").replace("_", "").isalnum():
+            raise ValueError(f"a backend kind is letters, digits, '-' and '_'; got {self.kind!r}")
+        if self.kind.lower() in ("http", "https"):
+            raise ValueError(f"{self.kind!r} cannot be a backend kind: it would read as a URL")
+        if self.takes not in ("server", "path"):
+            raise ValueError(f"backend {self.kind!r}: takes must be 'server' or 'path', got {self.takes!r}")
+        if self.takes == "path" and (self.default_url or self.needs_url):
+            raise ValueError(f"backend {self.kind!r} takes a path, so it has no URL (default_url, needs_url)")
+        if self.takes == "server" and self.projector:
+            raise ValueError(f"backend {self.kind!r} takes a server, so it has no projector path")
+        if self.needs_url and self.default_url:
+            raise ValueError(f"backend {self.kind!r} has a default URL, so it cannot need one (needs_url)")
+        if not callable(self.build):
+            raise ValueError(f"backend {self.kind!r}: build must be callable, got {self.build!r}")
+
+    @property
+    def form(self) -> str:
+        """The spec form of this kind, as the help line shows it (``ollama:MODEL[@URL]``)."""
+        if self.takes == "path":
+            return f"{self.kind}:PATH" + (f"[{_PROJECTOR}PATH]" if self.projector else "")
+        return f"{self.kind}:MODEL" + ("@URL" if self.needs_url else "[@URL]")
+
+    def describe(self) -> str:
+        """The help line's entry for this kind: its form and what it is (``'ollama:MODEL[@URL]'``)."""
+        return f"'{self.form}'" + (f" ({self.help})" if self.help else "")
+
+
+_BACKENDS: dict[str, Backend] = {}
+
+
+def register_backend(backend: Backend) -> Backend:
+    """Add a kind of backend, so `parse_spec` reads ``KIND:...`` and `from_spec` builds it.
+
+    Returns the backend (so it can be kept for reference). Raises ValueError when the kind is
+    registered already: a kind names one backend, and a second registration is a mistake.
+    """
+    if not isinstance(backend, Backend):
+        raise TypeError(f"register_backend takes a Backend, got {type(backend).__name__}")
+    if backend.kind in _BACKENDS:
+        raise ValueError(
+            f"model backend {backend.kind!r} is registered already (as {_BACKENDS[backend.kind].build!r}); "
+            "choose another kind"
+        )
+    _BACKENDS[backend.kind] = backend
+    return backend
+
+
+def backends() -> Mapping[str, Backend]:
+    """Every registered kind of backend, by kind, in the order they were registered (a copy)."""
+    return dict(_BACKENDS)
+
+
+def spec_help() -> str:
+    """The accepted spec forms, one entry per registered kind: the tail of every `ModelSpecError`."""
+    bare = {_BARE_NAME_KIND: f"'{DEFAULT_OPENAI_MODEL}' or ", _BARE_GGUF_KIND: "'PATH.gguf' or "}
+    entries = (bare.get(kind, "") + backend.describe() for kind, backend in _BACKENDS.items())
+    return "expected one of: " + "; ".join(entries)
+
+
+def __getattr__(name: str) -> Any:
+    """`SPEC_HELP`: the help line as a name, computed from the registry when read."""
+    if name == "SPEC_HELP":
+        return spec_help()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+# --- parsing --------------------------------------------------------------------------------------
 
 
 def parse_spec(spec: str) -> BackendSpec:
@@ -92,38 +184,48 @@ def parse_spec(spec: str) -> BackendSpec:
     """
     text = spec.strip()
     if not text:
-        raise ModelSpecError(f"empty model spec; {SPEC_HELP}")
+        raise ModelSpecError(f"empty model spec; {spec_help()}")
     kind, sep, rest = text.partition(":")
-    if not sep or kind not in (*_GRAMMAR_MODES, "llamacpp", "replay"):
-        if text.lower().endswith(".gguf") or _PROJECTOR in text:
-            return _llamacpp(text, spec)
-        if sep and kind not in ("http", "https") and "/" not in kind:
-            raise ModelSpecError(f"unknown model backend {kind!r} in spec {spec!r}; {SPEC_HELP}")
-        if "@" in text or "/" in text:
-            raise ModelSpecError(f"cannot read model spec {spec!r}; {SPEC_HELP}")
-        return BackendSpec("openai", text)
-    if kind in ("llamacpp", "replay"):
-        if not rest.strip():
-            raise ModelSpecError(f"spec {spec!r} needs a path after '{kind}:'; {SPEC_HELP}")
-        return _llamacpp(rest, spec) if kind == "llamacpp" else BackendSpec("replay", rest.strip())
-    model, url = _split_url(rest)
-    if not model:
-        raise ModelSpecError(f"spec {spec!r} names no model after '{kind}:'; {SPEC_HELP}")
-    if kind == "openai":
-        return BackendSpec("openai", model, url)
-    if url is None:
-        url = DEFAULT_URLS.get(kind)
-        if url is None:
-            raise ModelSpecError(f"spec {spec!r} needs a server URL: '{kind}:{model}@http://HOST:PORT/v1'")
-    return BackendSpec(kind, model, url)  # type: ignore[arg-type]
+    backend = _BACKENDS.get(kind) if sep else None
+    if backend is None:
+        return _parse_bare(text, spec)
+    if backend.takes == "path":
+        return _parse_path(backend, rest, spec)
+    return _parse_server(backend, rest, spec)
 
 
-def _llamacpp(rest: str, spec: str) -> BackendSpec:
+def _parse_bare(text: str, spec: str) -> BackendSpec:
+    """A spec with no registered kind: a GGUF path, an OpenAI model name, or a mistake."""
+    if text.lower().endswith(".gguf") or _PROJECTOR in text:
+        return _parse_path(_BACKENDS[_BARE_GGUF_KIND], text, spec)
+    kind, sep, _ = text.partition(":")
+    if sep and kind not in ("http", "https") and "/" not in kind:
+        raise ModelSpecError(f"unknown model backend {kind!r} in spec {spec!r}; {spec_help()}")
+    if "@" in text or "/" in text:
+        raise ModelSpecError(f"cannot read model spec {spec!r}; {spec_help()}")
+    return BackendSpec(_BARE_NAME_KIND, text)
+
+
+def _parse_path(backend: Backend, rest: str, spec: str) -> BackendSpec:
+    if not rest.strip():
+        raise ModelSpecError(f"spec {spec!r} needs a path after '{backend.kind}:'; {spec_help()}")
+    if not backend.projector:
+        return BackendSpec(backend.kind, rest.strip())
     model, sep, projector = rest.partition(_PROJECTOR)
     model, projector = model.strip(), projector.strip()
     if not model or (sep and not projector):
-        raise ModelSpecError(f"spec {spec!r} needs a GGUF path (and a projector path after ',mmproj='); {SPEC_HELP}")
-    return BackendSpec("llamacpp", model, projector=projector or None)
+        raise ModelSpecError(f"spec {spec!r} needs a GGUF path (and a projector path after ',mmproj='); {spec_help()}")
+    return BackendSpec(backend.kind, model, projector=projector or None)
+
+
+def _parse_server(backend: Backend, rest: str, spec: str) -> BackendSpec:
+    model, url = _split_url(rest)
+    if not model:
+        raise ModelSpecError(f"spec {spec!r} names no model after '{backend.kind}:'; {spec_help()}")
+    url = url or backend.default_url
+    if url is None and backend.needs_url:
+        raise ModelSpecError(f"spec {spec!r} needs a server URL: '{backend.kind}:{model}@http://HOST:PORT/v1'")
+    return BackendSpec(backend.kind, model, url)
 
 
 def _split_url(rest: str) -> tuple[str, str | None]:
@@ -135,6 +237,9 @@ def _split_url(rest: str) -> tuple[str, str | None]:
     return rest[:index].strip(), rest[index + 1 :].strip().rstrip("/")
 
 
+# --- building -------------------------------------------------------------------------------------
+
+
 def from_spec(spec: str | BackendSpec, **options: Any) -> ChatModel:
     """The backend a spec names, built with `options` passed to its constructor.
 
@@ -142,30 +247,47 @@ def from_spec(spec: str | BackendSpec, **options: Any) -> ChatModel:
     local Ollama; ``from_spec("replay:runs/r1")`` replays the calls recorded in that run directory.
     Options are the backend's keyword arguments: `OpenAIChatModel`'s (``timeout=``,
     ``max_retries=``, ``grammar=``, ``api_key=``...), `LlamaCppChatModel`'s (``n_ctx=``,
-    ``chat_format=``...) or `CachedChatModel`'s (``model_name=``).
+    ``chat_format=``...), `CachedChatModel`'s (``model_name=``) or a registered build's.
 
     Raises:
         ModelSpecError: the spec names no backend, or an option does not apply to that backend.
         ModelError: the backend cannot be set up (no key, no recording, llama-cpp-python missing).
     """
     parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    if parsed.kind == "replay":
-        from .cache import CachedChatModel
+    backend = _BACKENDS.get(parsed.kind)
+    if backend is None:
+        raise ModelSpecError(f"unknown model backend {parsed.kind!r} in spec {str(parsed)!r}; {spec_help()}")
+    if not _takes_any_keyword(backend.build):
+        _check_options(backend.build, options, parsed, fixed=_positional_names(backend.build)[:1])
+    return backend.build(parsed, **options)
 
-        _check_options(CachedChatModel, options, parsed, fixed=("inner", "path", "mode"))
-        return CachedChatModel(None, Path(parsed.model), mode="replay", **options)
-    if parsed.kind == "llamacpp":
-        from .llama_cpp_local import LlamaCppChatModel
 
-        _check_options(LlamaCppChatModel, options, parsed, fixed=("model_path",))
-        if parsed.projector is not None:
-            options.setdefault("clip_model_path", parsed.projector)
-        return LlamaCppChatModel(parsed.model, **options)
+def build_openai_compatible(spec: BackendSpec, **options: Any) -> ChatModel:
+    """An `OpenAIChatModel` for a server kind: the spec's model and URL, the kind's grammar mode."""
     from .openai_compat import OpenAIChatModel
 
-    _check_options(OpenAIChatModel, options, parsed, fixed=("model", "base_url"))
-    options.setdefault("grammar", _GRAMMAR_MODES[parsed.kind])
-    return OpenAIChatModel(parsed.model, base_url=parsed.base_url, **options)
+    _check_options(OpenAIChatModel, options, spec, fixed=("model", "base_url"))
+    backend = _BACKENDS.get(spec.kind)
+    options.setdefault("grammar", backend.grammar if backend is not None else None)
+    return OpenAIChatModel(spec.model, base_url=spec.base_url, **options)
+
+
+def build_llama_cpp(spec: BackendSpec, **options: Any) -> ChatModel:
+    """A `LlamaCppChatModel` for the spec's GGUF path (and projector); imports llama-cpp-python."""
+    from .llama_cpp_local import LlamaCppChatModel
+
+    _check_options(LlamaCppChatModel, options, spec, fixed=("model_path",))
+    if spec.projector is not None:
+        options.setdefault("clip_model_path", spec.projector)
+    return LlamaCppChatModel(spec.model, **options)
+
+
+def build_replay(spec: BackendSpec, **options: Any) -> ChatModel:
+    """A `CachedChatModel` replaying the recording at the spec's path (a run directory or the file)."""
+    from .cache import CachedChatModel
+
+    _check_options(CachedChatModel, options, spec, fixed=("inner", "path", "mode"))
+    return CachedChatModel(None, Path(spec.model), mode="replay", **options)
 
 
 def default_spec(environ: Mapping[str, str] = os.environ) -> str | None:
@@ -174,12 +296,71 @@ def default_spec(environ: Mapping[str, str] = os.environ) -> str | None:
     return DEFAULT_OPENAI_MODEL if environ.get("OPENAI_API_KEY", "").strip() else None
 
 
-def _check_options(backend: type, options: Mapping[str, Any], spec: BackendSpec, fixed: tuple[str, ...]) -> None:
-    """A clear error for an option the backend does not take (or one the spec itself sets)."""
-    accepted = [name for name in inspect.signature(backend.__init__).parameters if name not in ("self", *fixed)]
+_NAMED = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+
+
+def _takes_any_keyword(target: Callable[..., Any]) -> bool:
+    """Whether `target` takes ``**options`` (then it checks its own), or has no signature to check against."""
+    try:
+        parameters = inspect.signature(target).parameters.values()
+    except (TypeError, ValueError):
+        return True
+    return any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+
+
+def _positional_names(target: Callable[..., Any]) -> tuple[str, ...]:
+    kinds = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return tuple(name for name, p in inspect.signature(target).parameters.items() if p.kind in kinds)
+
+
+def _check_options(
+    target: Callable[..., Any], options: Mapping[str, Any], spec: BackendSpec, fixed: tuple[str, ...]
+) -> None:
+    """A clear error for an option the backend (a class or a build) does not take, or one the spec sets."""
+    parameters = inspect.signature(target).parameters.items()
+    accepted = [name for name, p in parameters if p.kind in _NAMED and name not in fixed]
     unknown = sorted(set(options) - set(accepted))
     if unknown:
         raise ModelSpecError(
             f"option{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} do{'' if len(unknown) > 1 else 'es'} "
-            f"not apply to {spec.kind} backend {str(spec)!r}; it takes {', '.join(accepted)}"
+            f"not apply to {spec.kind} backend {str(spec)!r}; it takes {', '.join(accepted) or 'none'}"
         )
+
+
+# --- the built-in kinds ---------------------------------------------------------------------------
+
+register_backend(Backend("openai", build_openai_compatible, help="needs OPENAI_API_KEY"))
+register_backend(  # Ollama takes JSON schemas only, no GBNF: no grammar mode
+    Backend("ollama", build_openai_compatible, default_url="http://127.0.0.1:11434/v1")
+)
+register_backend(
+    Backend(
+        "vllm",
+        build_openai_compatible,
+        default_url="http://127.0.0.1:8000/v1",
+        grammar="vllm",
+        help="grammars as structured outputs",
+    )
+)
+register_backend(
+    Backend(
+        "llama-server",
+        build_openai_compatible,
+        default_url="http://127.0.0.1:8080/v1",
+        grammar="gbnf",
+        help="llama.cpp / llama-cpp-python server, with grammars",
+    )
+)
+register_backend(
+    Backend("openai-compat", build_openai_compatible, needs_url=True, help="any other OpenAI-compatible server")
+)
+register_backend(
+    Backend(
+        "llamacpp",
+        build_llama_cpp,
+        takes="path",
+        projector=True,
+        help="a GGUF in process, extra 'local'",
+    )
+)
+register_backend(Backend("replay", build_replay, takes="path", help="a run directory or a recording's .sqlite file"))
