@@ -21,11 +21,16 @@ from ive.tools import (  # noqa: E402
     ActionTools,
     ChoiceParam,
     FailureKind,
+    InPlace,
     ObjectParam,
+    RotateTool,
     Skill,
+    Tool,
+    ToolBox,
     ToolSpec,
     parse_skills,
 )
+from ive.tools.rotate import footprint_heading  # noqa: E402
 
 FINE = sim.OracleConfig(level="fine")
 INVERSE = {"In Front Of": "Behind", "Behind": "In Front Of", "To The Left Of": "To The Right Of"}
@@ -295,40 +300,95 @@ def test_a_robot_fault_is_an_outcome():
     assert outcome.pick_point is not None and outcome.result is None
 
 
-# --- a new tool: one registration in the language, one in the executor --------------------------------
+# --- a new tool: one object added to the tool box ----------------------------------------------------
 
 
-def test_a_registered_tool_is_parsed_and_executed_with_no_change_elsewhere(env):
-    shift = ToolSpec(
+class Shift(Tool):
+    """Slides an object 5 cm in a direction: a tool written outside ive, through the public API only."""
+
+    spec = ToolSpec(
         name="shift",
         verb="shift",
         params=(ObjectParam("obj_a"), ChoiceParam("DIRECTION", tuple(DIRECTIONS))),
         description=("Slides an object 5 cm in a direction.",),
         example=("red block", "Behind"),
     )
-    language = DEFAULT_TOOLS.copy()
-    language.register(shift)
-    obj, _ = central_pair(env)
-    x, y, _ = env.object_poses()[obj].position
-    towards_centre = "To The Right Of" if x < 0.5 else "To The Left Of"
-    answer = f"1. shift({obj.replace(' ', '_')}, {towards_centre.lower()})"
-    (skill,) = parse_skills(answer, env.objects, language).skills
 
-    def place(perception, moved, skill):
+    def place(self, perception, moved, skill, rng):
         axis, sign = DIRECTIONS[skill.args[0]]
         xy = np.array(moved.mask_midpoint)
         xy[axis] += sign * 0.05
         return DropPoint(float(xy[0]), float(xy[1]), perception.workspace.table_z)
 
-    def check(before, after, skill, plan):
+    def check(self, before, after, skill, plan):
         axis, sign = DIRECTIONS[skill.args[0]]
         step = sign * (after.objects[skill.obj].mask_midpoint[axis] - before.objects[skill.obj].mask_midpoint[axis])
         return None if step > 0.03 else f"moved {step:+.3f} m"
 
-    tools = ActionTools(env)
-    tools.register("shift", place, check)
-    outcome = tools.execute(skill)
+    def effect(self, skill):
+        return InPlace()
+
+    def skills(self, obj, objects):
+        return [Skill("shift", obj, (direction,)) for direction in DIRECTIONS]
+
+
+def test_a_tool_added_to_the_box_is_parsed_and_executed_with_no_change_elsewhere(env):
+    box = ToolBox((*DEFAULT_TOOLS.tools, Shift()))
+    obj, _ = central_pair(env)
+    x, y, _ = env.object_poses()[obj].position
+    towards_centre = "To The Right Of" if x < 0.5 else "To The Left Of"
+    answer = f"1. shift({obj.replace(' ', '_')}, {towards_centre.lower()})"
+    (skill,) = parse_skills(answer, env.objects, box).skills
+    assert "4. `shift(obj_a, DIRECTION)`" in box.action_types_block()
+
+    outcome = ActionTools(env, tools=box).execute(skill)
     assert outcome.succeeded, outcome
     moved_x = env.object_poses()[obj].position[0] - x
     assert moved_x == pytest.approx(0.05 if x < 0.5 else -0.05, abs=0.01)
+    assert ActionTools(env).execute(skill).failure == FailureKind.UNKNOWN_TOOL  # the default box lacks it
+
+
+def test_a_tool_box_holds_whole_tools():
+    with pytest.raises(TypeError, match="holds whole tools"):
+        DEFAULT_TOOLS.copy().register(Shift.spec)
+    assert DEFAULT_TOOLS.copy().tools == DEFAULT_TOOLS.tools
     assert RELATION_OFFSET == 0.08  # the paper's offset, unchanged by the new tool
+
+
+# --- the fourth tool: rotate ---------------------------------------------------------------------
+
+
+@pytest.fixture
+def elongated():
+    """A scene whose diamond and pan show their heading from above (the vima5 shapes are near-round)."""
+    specs = [
+        sim.ObjectSpec(shape, colour) for shape, colour in [("diamond", "green"), ("pan", "red"), ("block", "blue")]
+    ]
+    env = sim.TabletopEnv(objects=specs, seed=3)
+    yield env
+    env.close()
+
+
+@pytest.mark.parametrize("degrees", [90.0, -45.0])
+def test_rotate_turns_an_elongated_object_where_it_stands(elongated, degrees):
+    box = ToolBox((*DEFAULT_TOOLS.tools, RotateTool()))
+    tools = ActionTools(elongated, tools=box)
+    start = tools.perceive().objects["green diamond"]
+    (skill,) = parse_skills(f"rotate(green diamond, {degrees:g})", elongated.objects, box).skills
+    outcome = tools.execute(skill)
+    assert outcome.succeeded, outcome
+    after = tools.perceive().objects["green diamond"]
+    assert math.dist(start.mask_midpoint, after.mask_midpoint) < 0.03
+    turned = (footprint_heading(after)[0] - footprint_heading(start)[0] - degrees + 90) % 180 - 90
+    assert abs(turned) < 20  # the footprint's long axis turned by the degrees asked (modulo half a turn)
+
+
+def test_rotate_sees_when_the_object_did_not_turn(elongated):
+    class Stiff(RotateTool):
+        def rotation(self, skill):  # a wrist that does not turn
+            return 0.0
+
+    tools = ActionTools(elongated, tools=ToolBox((*DEFAULT_TOOLS.tools, Stiff())))
+    outcome = tools.execute(Skill("rotate", "green diamond", ("90",)))
+    assert not outcome.succeeded and outcome.failure == FailureKind.MISPLACED
+    assert "not +90" in outcome.message

@@ -20,7 +20,7 @@ from ive.scene import (
     Retrieved,
     SceneGraph,
     SceneGraphError,
-    Transition,
+    TransitionRecord,
     edit_distance,
 )
 from ive.scene._index import SceneIndex, cell_meaning, node_cell, pair_cell, pair_cost_table
@@ -166,7 +166,7 @@ def test_transitions_keep_the_history_in_order():
     first = memory.add_transition(A, ["pick a", "place a on c"], B, "ok", step=0)
     memory.add_transition(B, ("push b",), C, {"ok": False, "reason": "blocked"}, step=1)
     memory.add_transition(C, [], D, "no-op")
-    assert first == Transition(A, ("pick a", "place a on c"), B, "ok", 0)
+    assert first == TransitionRecord(A, ("pick a", "place a on c"), B, "ok", 0)
     assert [t.after for t in memory.transitions()] == [B, C, D]
     assert [t.before for t in memory.transitions(last=2)] == [B, C]
     assert memory.transitions(last=0) == [] and len(memory.transitions(last=10)) == 3
@@ -235,7 +235,7 @@ def test_reopening_a_memory_file_restores_everything(tmp_path):
     with Memory.open(path) as memory:
         assert [(r.graph, r.distance, r.visits, r.first_step, r.last_step) for r in memory.retrieve(A, 100)] == expected
         assert names in memory and memory.visits(A) == 2
-        assert memory.transitions() == [Transition(A, ("pick a",), B, {"ok": True}, 1)]
+        assert memory.transitions() == [TransitionRecord(A, ("pick a",), B, {"ok": True}, 1)]
         memory.add(C, step=3)
     with Memory.open(path) as memory:
         assert list(memory) == [A, B, names, C]

@@ -15,7 +15,7 @@ from ive.agent import (
 )
 from ive.agent.parsing import blocks
 from ive.scene import NEAR, STACKED_ON, Relation, SceneGraph
-from ive.tools.skills import Skill
+from ive.tools import Skill
 
 OBJECTS = ["yellow block", "white heart", "blue ring", "red round"]
 CURRENT = SceneGraph(OBJECTS, [("yellow block", NEAR, "white heart")])

@@ -22,7 +22,7 @@ from ive.agent.prompting import (
 )
 from ive.agent.types import Feedback, Proposal, Transition, Verdict
 from ive.scene import NEAR, STACKED_ON, RelationVocabulary, SceneGraph
-from ive.tools.skills import DEFAULT_TOOLS, parse_skills
+from ive.tools import DEFAULT_TOOLS, parse_skills
 
 OBJECTS = ["yellow block", "white heart", "red round"]
 G0 = SceneGraph(OBJECTS, [("yellow block", NEAR, "white heart")])

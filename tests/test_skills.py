@@ -58,10 +58,9 @@ def test_canonical_text_is_the_papers_call_syntax():
 
 def test_target_is_the_reference_object_of_a_relation_skill():
     assert Skill("relation", "yellow block", ("Behind", "red round")).target == "red round"
-    assert Skill("relation", "yellow block", ("Behind", "red round")).relation == "Behind"
     assert Skill("grid", "yellow block", ("B8",)).target is None
-    assert Skill("grid", "yellow block", ("B8",)).cell == "B8"
     assert Skill("arrange", "yellow block").target is None
+    assert Skill("relation", "yellow block", ("Behind", "red round")).objects == ("yellow block", "red round")
 
 
 # --- as models actually write them -------------------------------------------------------------
@@ -378,7 +377,7 @@ def test_registering_a_tool_extends_the_prompt_and_the_parser():
         description=("Rotates an object in place about the vertical axis.",),
         example=("red block", "90"),
     )
-    tools = DEFAULT_TOOLS.copy()
+    tools = ToolRegistry(DEFAULT_TOOLS.specs)
     tools.register(rotate)
 
     block = tools.action_types_block()
@@ -392,6 +391,11 @@ def test_registering_a_tool_extends_the_prompt_and_the_parser():
     assert [e.kind for e in parsed.errors] == [SkillErrorKind.BAD_ARGUMENT]
     assert str(parsed.skills[0]) == "rotate(red cross, 90)"
     assert parse_skills(format_skills(parsed.skills), OBJECTS, tools).skills == parsed.skills
+    negative = parse_skills(
+        "rotate(red cross, -45)\nrotate(red cross, -12.5 degrees)\nrotate(red cross, nan)", OBJECTS, tools
+    )
+    assert [s.args for s in negative.skills] == [("-45",), ("-12.5",)]  # the sign survives
+    assert [e.kind for e in negative.errors] == [SkillErrorKind.BAD_ARGUMENT]
     # the default registry is untouched
     assert error_kind("rotate(red cross, 90)") == SkillErrorKind.UNKNOWN_TOOL
 

@@ -27,8 +27,7 @@ from ive.agent.loop import ExplorationLoop, LoopConfig
 from ive.models.base import ChatRequest, Completion, ModelError, Usage
 from ive.scene import NEAR, STACKED_ON, SceneGraph
 from ive.scene.memory import Memory
-from ive.tools.actions import ActionTools
-from ive.tools.skills import ARRANGE_TOOL, RELATION_TOOL, Skill, ToolRegistry
+from ive.tools import ARRANGE_TOOL, RELATION_TOOL, ActionTools, Skill, ToolRegistry
 from ive.world import CameraView, Observation
 
 OBJECTS = ["yellow block", "white heart", "red round"]

@@ -1,13 +1,14 @@
 """The paper's ablation baselines as Explorers: the random tool selector and the rule-based explorer.
 
 They plug into the same loop as the IVE modules (paper, Figure 6); nothing here knows about
-simulators or models.
+simulators or models, and neither names a tool: both ask the run's `ToolBox`.
 
 - `RandomExplorer` (``--agent random``): one uniformly random skill per cycle, no planning: a
-  uniform tool, a uniform object, uniform arguments.
+  uniform tool, a uniform object, uniform arguments (`ToolBox.sample`).
 - `RuleExplorer` (``--explorer rule``): rules generate the target graph (one random change to the
   current graph: put a random object On, Near or away from another), and the skill writer turns the
-  change into skills, as the paper's rule-based variant keeps the model for writing skills.
+  change into a skill of the tool box whose effect makes it (`ToolBox.achieving`), as the paper's
+  rule-based variant keeps the model for writing skills.
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ive.agent.symbolic import is_topmost, top_of_stack
 from ive.agent.types import ExplorerContext, Proposal
 from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
-from ive.tools.skills import DEFAULT_TOOLS, RELATIONS, Skill, ToolRegistry
-from ive.world import DEFAULT_WORKSPACE
+from ive.scene.stacks import is_topmost, top_of_stack
+from ive.tools import DEFAULT_TOOLS, Beside, Cleared, OnTop, Skill, ToolBox
 
-_DIRECTIONS = tuple(r for r in RELATIONS if r != STACKED_ON)
+CHANGES = {"stack": OnTop, "near": Beside, "away": Cleared}
+"""The rule explorer's changes to a graph, and the effect a skill must have to make each."""
 
 
 class RandomExplorer:
@@ -30,9 +31,9 @@ class RandomExplorer:
 
     name = "random"
 
-    def __init__(self, objects: Sequence[str], tools: ToolRegistry = DEFAULT_TOOLS, seed: int = 0) -> None:
+    def __init__(self, objects: Sequence[str], tools: ToolBox = DEFAULT_TOOLS, seed: int = 0) -> None:
         self.objects = tuple(objects)
-        self.tools = {spec.name for spec in tools.specs}
+        self.tools = tools
         self.rng = np.random.default_rng(seed)
 
     def reseed(self, seed: Sequence[int] | int) -> None:
@@ -42,17 +43,7 @@ class RandomExplorer:
         return Proposal(None, (self.random_skill(),), "uniformly random skill")
 
     def random_skill(self) -> Skill:
-        tool = sorted(self.tools)[int(self.rng.integers(len(self.tools)))]
-        obj = self._pick(self.objects)
-        if tool == "relation":
-            target = self._pick([o for o in self.objects if o != obj])
-            return Skill("relation", obj, (self._pick(RELATIONS), target))
-        if tool == "grid":
-            return Skill("grid", obj, (self._pick(DEFAULT_WORKSPACE.cells()),))
-        return Skill("arrange", obj)
-
-    def _pick(self, options: Sequence[str]) -> str:
-        return options[int(self.rng.integers(len(options)))]
+        return self.tools.sample(self.objects, self.rng)
 
 
 class RuleExplorer:
@@ -60,8 +51,9 @@ class RuleExplorer:
 
     name = "rule"
 
-    def __init__(self, objects: Sequence[str], seed: int = 0) -> None:
+    def __init__(self, objects: Sequence[str], seed: int = 0, tools: ToolBox = DEFAULT_TOOLS) -> None:
         self.objects = tuple(objects)
+        self.tools = tools
         self.rng = np.random.default_rng(seed)
 
     def reseed(self, seed: Sequence[int] | int) -> None:
@@ -75,11 +67,17 @@ class RuleExplorer:
         moved = movable[int(self.rng.integers(len(movable)))]
         others = [n for n in current.nodes if n != moved]
         other = others[int(self.rng.integers(len(others)))]
-        change = ("stack", "near", "away")[int(self.rng.integers(3))]
+        change = tuple(CHANGES)[int(self.rng.integers(len(CHANGES)))]
         if change == "stack" and top_of_stack(current, other) == moved:
             change = "near"  # `moved` already tops the stack through `other`: stacking changes nothing
-        desired = self.target_graph(current, moved, other, change)
         skill = self.write_skill(current, moved, other, change)
+        if skill is None:  # the tool box has no skill for this change: try the others in turn
+            for change in CHANGES:
+                if (skill := self.write_skill(current, moved, other, change)) is not None:
+                    break
+        if skill is None:
+            return Proposal(None, (), f"no tool moves {moved} on, near or away from {other}", ("nothing to propose",))
+        desired = self.target_graph(current, moved, other, change)
         return Proposal(desired, (skill,), f"rule: {change} {moved} / {other}")
 
     @staticmethod
@@ -91,9 +89,10 @@ class RuleExplorer:
             kept.append(Relation(moved, NEAR, other))
         return current.with_edges(kept)
 
-    def write_skill(self, current: SceneGraph, moved: str, other: str, change: str) -> Skill:
-        if change == "stack":
-            return Skill("relation", moved, (STACKED_ON, other))
-        if change == "near":
-            return Skill("relation", moved, (_DIRECTIONS[int(self.rng.integers(len(_DIRECTIONS)))], other))
-        return Skill("arrange", moved)
+    def write_skill(self, current: SceneGraph, moved: str, other: str, change: str) -> Skill | None:
+        """A skill of the tool box that makes `change` (a random one where several do), or None."""
+        target = None if change == "away" else other
+        options = self.tools.achieving(CHANGES[change], moved, current.nodes, target)
+        if len(options) <= 1:
+            return options[0] if options else None
+        return options[int(self.rng.integers(len(options)))]

@@ -12,7 +12,7 @@ import numpy as np
 
 from ive.models.base import ChatModel, ImagePart
 from ive.scene.graph import DEFAULT_RELATIONS, RelationVocabulary
-from ive.tools.skills import DEFAULT_TOOLS, CellParam, ToolRegistry
+from ive.tools import DEFAULT_TOOLS, CellParam, ToolRegistry
 from ive.world import Observation
 
 from .conversation import Conversation, OnCall

@@ -19,6 +19,7 @@ from ive.scene.graph import (
     TO_THE_LEFT_OF,
     TO_THE_RIGHT_OF,
 )
+from ive.tools.skills import CellParam, ChoiceParam, NumberParam, ObjectParam
 from ive.world import Workspace
 
 OBJECT = "object"
@@ -198,9 +199,7 @@ def _skill_form(spec: object) -> SkillForm:
 
 
 def _slot_of(param: object) -> str | tuple[str, ...]:
-    """The grammar slot of one `ive.tools` parameter (imported here only: the coupling stays thin)."""
-    from ive.tools.skills import CellParam, ChoiceParam, NumberParam, ObjectParam
-
+    """The grammar slot of one `ive.tools` parameter."""
     if isinstance(param, ObjectParam):
         return OBJECT
     if isinstance(param, ChoiceParam):

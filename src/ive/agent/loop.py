@@ -14,8 +14,9 @@ nothing of simulators, model backends or how runs are stored.
 
 from __future__ import annotations
 
+import itertools
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -23,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from ive.agent.symbolic import SkillEffectModel, declutter_skills, is_topmost
 from ive.agent.types import (
     Describer,
     Explorer,
     ExplorerContext,
     Feedback,
+    LearnsFromSkills,
     ModelCall,
     ModuleFailed,
     Proposal,
@@ -40,8 +41,8 @@ from ive.agent.types import (
 )
 from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory, Retrieved
-from ive.tools.actions import ActionTools, SkillOutcome
-from ive.tools.skills import Skill
+from ive.scene.stacks import below, is_topmost, stack_height
+from ive.tools import ActionTools, Skill, SkillOutcome, ToolBox
 from ive.world import Observation, Robot
 
 
@@ -184,7 +185,7 @@ class ExplorationLoop:
         tools: ActionTools,
         memory: Memory,
         config: LoopConfig = LoopConfig(),
-        effects: SkillEffectModel | None = None,
+        effects: LearnsFromSkills | None = None,
         seed: int = 0,
     ) -> None:
         self.robot = robot
@@ -305,16 +306,18 @@ class ExplorationLoop:
         return tuple(self.memory.retrieve(current, self.config.tau, limit=self.config.retrieve_limit))
 
     def _declutter(self, current: SceneGraph, step: int) -> tuple[Skill, ...]:
-        skills = declutter_skills(current, self.config.max_skills)
+        skills = declutter_skills(current, self.config.max_skills, self.tools.tools)
         return skills or self._fallback(current, step)
 
     def _fallback(self, current: SceneGraph, step: int) -> tuple[Skill, ...]:
-        """Every plan was rejected: arrange one topmost object (chosen reproducibly)."""
+        """Every plan was rejected: clear away one topmost object (chosen reproducibly) with the tool
+        box's clearing skill (the arranger's); nothing when the box has no such tool."""
         movable = [n for n in current.nodes if is_topmost(current, n)] or list(current.nodes)
         if not movable:
             return ()
         rng = np.random.default_rng([self.seed, step, 1])
-        return (Skill("arrange", movable[int(rng.integers(len(movable)))]),)
+        skill = self.tools.tools.clearing_skill(movable[int(rng.integers(len(movable)))], current.nodes)
+        return (skill,) if skill is not None else ()
 
     # --- learning ------------------------------------------------------------------------------
 
@@ -353,3 +356,14 @@ class ExplorationLoop:
     def _take_calls(self) -> list[ModelCall]:
         calls, self._calls = self._calls, []
         return calls
+
+
+def declutter_skills(graph: SceneGraph, limit: int, tools: ToolBox) -> tuple[Skill, ...]:
+    """Decluttering mode: clear away the topmost objects of the tallest stacks, then of the most crowded
+    ones, at most `limit` skills, each the tool box's clearing skill (none when it has no such tool)."""
+    crowd = Counter(itertools.chain.from_iterable((e.subject, e.object) for e in graph.edges))
+    stacked = [n for n in graph.nodes if below(graph, n) is not None and is_topmost(graph, n)]
+    stacked.sort(key=lambda n: -stack_height(graph, n))
+    crowded = [n for n, _ in crowd.most_common() if n not in stacked and is_topmost(graph, n)]
+    skills = (tools.clearing_skill(n, graph.nodes) for n in stacked + crowded)
+    return tuple(itertools.islice((s for s in skills if s is not None), limit))

@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 from ive.scene.graph import DEFAULT_RELATIONS, Relation, RelationVocabulary, SceneGraph, SceneGraphError
-from ive.tools.skills import DEFAULT_TOOLS, Skill, ToolRegistry, parse_skills
+from ive.tools import DEFAULT_TOOLS, Skill, ToolRegistry, parse_skills
 
 from .types import Proposal, Verdict
 

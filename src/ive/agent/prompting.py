@@ -22,8 +22,7 @@ from functools import cache
 from importlib import resources
 
 from ive.scene.graph import RelationVocabulary, SceneGraph
-from ive.scene.memory import Retrieved
-from ive.scene.memory import Transition as MemoryTransition
+from ive.scene.memory import Retrieved, TransitionRecord
 from ive.tools.skills import Skill, ToolRegistry
 
 from .types import Feedback, Transition
@@ -147,7 +146,7 @@ def action_sequence_example(tools: ToolRegistry) -> str:
     return "\n".join([*(spec.signature for spec in tools), "..."])
 
 
-def transition_history_block(transitions: Sequence[Transition | MemoryTransition]) -> str:
+def transition_history_block(transitions: Sequence[Transition | TransitionRecord]) -> str:
     """The paper's Scene Graph_1 -> Action_1 -> Scene Graph_2 -> ... trace, with each step's outcome.
 
     A transition whose `before` differs from the previous `after` (the describer saw the scene

@@ -17,7 +17,6 @@ It sees only what the agent sees (observations, its own graphs, its memory); not
 
 from __future__ import annotations
 
-import itertools
 from collections import Counter, defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -25,16 +24,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ive.agent.types import ExplorerContext, Proposal, Verdict, VerifierContext
-from ive.perception import Perception, perceive
+from ive.perception import RELATION_OFFSET, Perception, perceive
 from ive.perception.relations import NEAR_GAP, relations_from
-from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, Relation, SceneGraph
+from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
-from ive.tools.actions import SkillOutcome
-from ive.tools.skills import DEFAULT_TOOLS, RELATIONS, Skill, ToolRegistry
+from ive.scene.stacks import above, below, is_topmost, stack_height, top_of_stack
+from ive.tools import DEFAULT_TOOLS, DIRECTIONS, AtPoint, Beside, InPlace, OnTop, Skill, SkillOutcome, ToolBox
 from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
-
-RELATION_OFFSET = 0.08
-"""How far (m) the action tools place an object beside its target's extent (the paper's 0.08 m)."""
 
 MAX_STACK_HEIGHT = 3
 """Most objects the verifier lets stand in one stack."""
@@ -74,70 +70,23 @@ class Imagined:
         return cls(graph, centres, radii)
 
 
-def support_of(graph: SceneGraph, name: str) -> str | None:
-    """The object `name` is Stacked On, if any."""
-    for edge in graph.edges:
-        if edge.relation == STACKED_ON and edge.subject == name:
-            return edge.object
-    return None
-
-
-def load_on(graph: SceneGraph, name: str) -> str | None:
-    """The object Stacked On `name`, if any."""
-    for edge in graph.edges:
-        if edge.relation == STACKED_ON and edge.object == name:
-            return edge.subject
-    return None
-
-
-def top_of_stack(graph: SceneGraph, name: str) -> str:
-    """The topmost object of the stack that `name` is in (following Stacked On upwards)."""
-    seen = {name}
-    while (above := load_on(graph, name)) is not None and above not in seen:
-        seen.add(above)
-        name = above
-    return name
-
-
-def stack_height(graph: SceneGraph, name: str) -> int:
-    """Objects in the stack through `name`, from the table up to its top."""
-    bottom, seen = name, {name}
-    while (below := support_of(graph, bottom)) is not None and below not in seen:
-        seen.add(below)
-        bottom = below
-    height, node = 1, bottom
-    while (above := load_on(graph, node)) is not None and above not in seen | {bottom}:
-        seen.add(above)
-        node = above
-        height += 1
-    return height
-
-
-def is_topmost(graph: SceneGraph, name: str) -> bool:
-    return load_on(graph, name) is None
-
-
 # --- what skills do -------------------------------------------------------------------------
-
-
-def skill_kind(skill: Skill) -> str:
-    """A skill's kind for statistics: the relation for relation skills, else the tool name."""
-    return skill.args[0] if skill.tool == "relation" else skill.tool
 
 
 @dataclass
 class SkillEffectModel:
     """What each skill does to a scene graph: rules, corrected by the transitions observed.
 
-    Rules: the moved object leaves all its relations; `Stacked On` puts it on the top of the
-    target's stack; a direction puts it `RELATION_OFFSET` beside the target, and it is Near whatever
-    ends within `NEAR_GAP` of it; a grid cell puts it at the cell centre; `arrange` puts it alone.
+    Rules, read from each skill's `effect` in the tool box: the moved object leaves all its relations;
+    `OnTop` puts it on the top of the target's stack; `Beside` puts it `RELATION_OFFSET` beside the
+    target, and it is Near whatever ends within `NEAR_GAP` of it; `AtPoint` (a grid cell) puts it
+    there; `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict.
     Corrections: a (graph, skill) pair seen before predicts the graph it most often led to; whether
     a direction skill leaves the pair Near is the majority of what was observed for that pair.
     Success is the Laplace-smoothed rate of the same skill kind on the same target.
     """
 
-    workspace: Workspace = DEFAULT_WORKSPACE
+    tools: ToolBox = DEFAULT_TOOLS
     seen: dict[tuple[SceneGraph, str], Counter[SceneGraph]] = field(default_factory=lambda: defaultdict(Counter))
     near_counts: dict[tuple[str, str, str], list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
     success_counts: dict[tuple[str, str | None], list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
@@ -145,12 +94,13 @@ class SkillEffectModel:
     def observe(self, before: SceneGraph, skill: Skill, after: SceneGraph, succeeded: bool) -> None:
         """Learn from one executed skill."""
         self.seen[(before, str(skill))][after] += 1
-        counts = self.success_counts[(skill_kind(skill), skill.target)]
+        counts = self.success_counts[(self.tools.kind(skill), skill.target)]
         counts[0] += int(succeeded)
         counts[1] += 1
-        if skill.tool == "relation" and skill.target is not None and skill.args[0] != STACKED_ON and succeeded:
-            near = self.near_counts[(skill.obj, skill.args[0], skill.target)]
-            relation = after.relation_between(skill.obj, skill.target)
+        effect = self.tools.effect(skill)
+        if isinstance(effect, Beside) and succeeded:
+            near = self.near_counts[(skill.obj, effect.direction, effect.target)]
+            relation = after.relation_between(skill.obj, effect.target)
             near[0] += int(relation is not None and relation.relation == NEAR)
             near[1] += 1
 
@@ -159,16 +109,17 @@ class SkillEffectModel:
         return (ok + 1) / (total + 2)
 
     def attempts(self, skill: Skill) -> tuple[int, int]:
-        ok, total = self.success_counts.get((skill_kind(skill), skill.target), (0, 0))
+        ok, total = self.success_counts.get((self.tools.kind(skill), skill.target), (0, 0))
         return ok, total
 
     def predict(self, state: Imagined, skill: Skill) -> Imagined:
-        """The imagined scene after `skill` (unchanged if the object cannot be picked)."""
+        """The imagined scene after `skill` (unchanged if the object cannot be picked or stays in place)."""
         graph = state.graph
-        if skill.obj not in graph.nodes or not is_topmost(graph, skill.obj):
+        effect = self.tools.effect(skill)
+        if skill.obj not in graph.nodes or not is_topmost(graph, skill.obj) or isinstance(effect, InPlace):
             return state
         learned = self.seen.get((graph, str(skill)))
-        centre = self._new_centre(state, skill)
+        centre = self._new_centre(state, skill.obj, effect)
         centres = dict(state.centres)
         if centre is not None:
             centres[skill.obj] = centre
@@ -179,36 +130,35 @@ class SkillEffectModel:
         lifted = replace(
             state, graph=graph.with_edges(e for e in graph.edges if skill.obj not in (e.subject, e.object))
         )
-        edges = list(lifted.graph.edges) + self._new_edges(lifted, skill, centres)
+        edges = list(lifted.graph.edges) + self._new_edges(lifted, skill.obj, effect, centres)
         return replace(state, graph=graph.with_edges(edges), centres=centres)
 
-    def _new_centre(self, state: Imagined, skill: Skill) -> tuple[float, float] | None:
-        if skill.tool == "grid":
-            return self.workspace.cell_center(skill.args[0])
-        if skill.tool != "relation" or skill.target not in state.centres:
-            return None  # arrange: somewhere free, away from the others
-        tx, ty = state.centres[skill.target]
-        reach = state.radii.get(skill.target, 0.05) + RELATION_OFFSET
-        offset = {
-            STACKED_ON: (0.0, 0.0),
-            TO_THE_LEFT_OF: (-reach, 0.0),
-            TO_THE_RIGHT_OF: (reach, 0.0),
-            IN_FRONT_OF: (0.0, -reach),
-            BEHIND: (0.0, reach),
-        }.get(skill.args[0], (0.0, 0.0))
-        return (tx + offset[0], ty + offset[1])
+    @staticmethod
+    def _new_centre(state: Imagined, moved: str, effect: object) -> tuple[float, float] | None:
+        """Where the moved object's footprint will be centred, or None where that is not known ahead."""
+        if isinstance(effect, AtPoint):
+            return effect.xy
+        if isinstance(effect, OnTop) and effect.target in state.centres:
+            return state.centres[effect.target]
+        if isinstance(effect, Beside) and effect.target in state.centres:
+            tx, ty = state.centres[effect.target]
+            reach = state.radii.get(effect.target, 0.05) + RELATION_OFFSET
+            axis, sign = DIRECTIONS[effect.direction]
+            return (tx + sign * reach, ty) if axis == 0 else (tx, ty + sign * reach)
+        return None  # arranged: somewhere free, away from the others
 
-    def _new_edges(self, state: Imagined, skill: Skill, centres: Mapping[str, tuple[float, float]]) -> list[Relation]:
+    def _new_edges(
+        self, state: Imagined, moved: str, effect: object, centres: Mapping[str, tuple[float, float]]
+    ) -> list[Relation]:
         """Edges the moved object gains; `state` is the scene with it lifted out."""
-        moved, graph = skill.obj, state.graph
-        if skill.tool == "relation" and skill.args[0] == STACKED_ON and skill.target is not None:
-            return [Relation(moved, STACKED_ON, top_of_stack(graph, skill.target))]
-        if skill.tool == "relation" and skill.target is not None:
-            votes = self.near_counts.get((moved, skill.args[0], skill.target))
+        if isinstance(effect, OnTop):
+            return [Relation(moved, STACKED_ON, top_of_stack(state.graph, effect.target))]
+        if isinstance(effect, Beside):
+            votes = self.near_counts.get((moved, effect.direction, effect.target))
             if votes and votes[1]:
                 near_target = votes[0] * 2 >= votes[1]
-                others = [n for n in self._near_by_geometry(state, moved, centres) if n != skill.target]
-                return [Relation(moved, NEAR, n) for n in others + ([skill.target] if near_target else [])]
+                others = [n for n in self._near_by_geometry(state, moved, centres) if n != effect.target]
+                return [Relation(moved, NEAR, n) for n in others + ([effect.target] if near_target else [])]
         return [Relation(moved, NEAR, n) for n in self._near_by_geometry(state, moved, centres)]
 
     @staticmethod
@@ -219,7 +169,7 @@ class SkillEffectModel:
         mr = state.radii.get(moved, 0.05)
         near = []
         for other, (ox, oy) in centres.items():
-            if other == moved or support_of(state.graph, other) is not None:
+            if other == moved or below(state.graph, other) is not None:
                 continue  # only objects standing on the table end up beside the moved one
             gap = max(abs(mx - ox), abs(my - oy)) - mr - state.radii.get(other, 0.05)
             if gap < NEAR_GAP:
@@ -249,23 +199,12 @@ class ToolFeasibility:
         return f"{plan.failure}: {plan.message}" if isinstance(plan, SkillOutcome) else ""
 
 
-def candidate_skills(graph: SceneGraph, tools: ToolRegistry, rng: np.random.Generator, cells: int = 12) -> list[Skill]:
-    """Skills worth imagining from `graph`: topmost objects, every relation and target, some cells."""
-    names = {spec.name for spec in tools.specs}
+def candidate_skills(graph: SceneGraph, tools: ToolBox, rng: np.random.Generator) -> list[Skill]:
+    """Skills worth imagining from `graph`: each topmost object's candidates from every tool of the box."""
     skills: list[Skill] = []
-    all_cells = DEFAULT_WORKSPACE.cells()
     for obj in graph.nodes:
-        if not is_topmost(graph, obj):
-            continue
-        if "relation" in names:
-            for target in graph.nodes:
-                if target != obj:
-                    skills.extend(Skill("relation", obj, (relation, target)) for relation in RELATIONS)
-        if "grid" in names:
-            chosen = rng.choice(len(all_cells), size=min(cells, len(all_cells)), replace=False)
-            skills.extend(Skill("grid", obj, (all_cells[i],)) for i in sorted(chosen))
-        if "arrange" in names:
-            skills.append(Skill("arrange", obj))
+        if is_topmost(graph, obj):
+            skills.extend(tools.candidates(obj, graph.nodes, rng))
     return skills
 
 
@@ -292,9 +231,8 @@ class SymbolicExplorer:
     the Verifier rejected earlier in the step are not proposed again. Without memory (the
     ablation), only the current graph counts as seen.
 
-    The default lookahead is 1 (replan after every skill from a fresh observation): on vima5 it
-    found 92 unique evaluation graphs in 100 interactions against 75 for a 3-skill lookahead that
-    executes only its first skill, at a fifth of the planning time (seed 0; see BENCHMARKS.md).
+    The default lookahead is 1 (replan after every skill from a fresh observation), which explored
+    better and faster than imagining further ahead (BENCHMARKS.md, design measurements).
     """
 
     name = "symbolic"
@@ -304,7 +242,7 @@ class SymbolicExplorer:
         objects: Sequence[str],
         effects: SkillEffectModel,
         memory: Memory | None,
-        tools: ToolRegistry = DEFAULT_TOOLS,
+        tools: ToolBox = DEFAULT_TOOLS,
         max_skills: int = 3,
         lookahead: int = 1,
         beam_width: int = 6,
@@ -457,22 +395,14 @@ class SymbolicVerifier:
         if skill.obj not in graph.nodes:
             return f"{skill.obj} is not in the scene"
         if not is_topmost(graph, skill.obj):
-            return f"{load_on(graph, skill.obj)} is stacked on {skill.obj}; only the topmost object can be picked"
-        if skill.tool == "relation" and skill.args[0] == STACKED_ON and skill.target is not None:
+            return f"{above(graph, skill.obj)} is stacked on {skill.obj}; only the topmost object can be picked"
+        if isinstance(self.effects.tools.effect(skill), OnTop) and skill.target is not None:
             if skill.target == skill.obj or top_of_stack(graph, skill.target) == skill.obj:
                 return "cannot stack an object on itself"
             if stack_height(graph, skill.target) + 1 > self.max_stack:
                 return f"the stack under {skill.target} would exceed {self.max_stack} objects"
         ok, total = self.effects.attempts(skill)
         if total >= self.min_evidence and (total - ok) / total > self.max_failure_rate:
-            return f"{skill_kind(skill)} onto {skill.target or 'free space'} failed {total - ok} of {total} times"
+            kind = self.effects.tools.kind(skill)
+            return f"{kind} onto {skill.target or 'free space'} failed {total - ok} of {total} times"
         return ""
-
-
-def declutter_skills(graph: SceneGraph, limit: int) -> tuple[Skill, ...]:
-    """Arrange the topmost objects of the tallest stacks, then the most crowded ones: at most `limit`."""
-    crowd = Counter(itertools.chain.from_iterable((e.subject, e.object) for e in graph.edges))
-    stacked = [n for n in graph.nodes if support_of(graph, n) is not None and is_topmost(graph, n)]
-    stacked.sort(key=lambda n: -stack_height(graph, n))
-    crowded = [n for n, _ in crowd.most_common() if n not in stacked and is_topmost(graph, n)]
-    return tuple(Skill("arrange", n) for n in (stacked + crowded)[:limit])

@@ -27,8 +27,7 @@ import numpy as np
 
 from ive.models.base import ChatRequest, Completion
 from ive.scene.graph import SceneGraph
-from ive.scene.memory import Retrieved
-from ive.scene.memory import Transition as MemoryTransition
+from ive.scene.memory import Retrieved, TransitionRecord
 from ive.tools.skills import Skill
 from ive.world import Observation
 
@@ -128,14 +127,14 @@ class VerifierContext:
         observation: the current camera views.
         proposal: the Explorer's plan under review.
         transitions: the last h executed transitions, oldest first: the agent's `Transition`, or the
-            memory's (`ive.scene.memory.Transition`, skills as canonical text), as `Memory.transitions`
+            memory's (`ive.scene.memory.TransitionRecord`, skills as canonical text), as `Memory.transitions`
             returns them.
     """
 
     current: SceneGraph
     observation: Observation
     proposal: Proposal
-    transitions: Sequence[Transition | MemoryTransition] = ()
+    transitions: Sequence[Transition | TransitionRecord] = ()
 
 
 # --- accounting and failure -----------------------------------------------------------------------
@@ -214,6 +213,16 @@ class Explorer(Protocol):
 
 
 @runtime_checkable
+class LearnsFromSkills(Protocol):
+    """A module that learns what skills do from each one executed (the symbolic reasoner's effect model).
+
+    ``observe(before, skill, after, succeeded)`` is called once per interaction, in order.
+    """
+
+    def observe(self, before: SceneGraph, skill: Skill, after: SceneGraph, succeeded: bool) -> None: ...
+
+
+@runtime_checkable
 class Verifier(Protocol):
     """The Verifier: judges whether a proposal is feasible and leads to its desired graph.
 
@@ -229,6 +238,7 @@ __all__ = [
     "Explorer",
     "ExplorerContext",
     "Feedback",
+    "LearnsFromSkills",
     "ModelCall",
     "ModuleFailed",
     "Proposal",

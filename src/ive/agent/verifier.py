@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from ive.models.base import ChatModel
-from ive.tools.skills import DEFAULT_TOOLS, ToolRegistry
+from ive.tools import DEFAULT_TOOLS, ToolRegistry
 
 from .conversation import Conversation, OnCall
 from .images import view_images, with_images_note

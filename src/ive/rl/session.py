@@ -36,7 +36,7 @@ import numpy as np
 from ive.runs.config import ExploreConfig
 from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env, put_world_back, robot_record, set_poses
 from ive.runs.store import PoseRecord, RunStore
-from ive.tools.actions import FailureKind
+from ive.tools import FailureKind
 
 from .settings import RLSettings, require_rl
 

@@ -42,8 +42,7 @@ from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory
 from ive.sim import OracleConfig, TabletopEnv
 from ive.sim.scene import choose_objects
-from ive.tools.actions import ActionTools, SkillOutcome
-from ive.tools.skills import DEFAULT_TOOLS, parse_skills
+from ive.tools import DEFAULT_TOOLS, ActionTools, SkillOutcome, parse_skills
 from ive.world import Observation, PickPlaceResult, Workspace
 
 CONFIG_FILE = "config.json"
@@ -386,7 +385,7 @@ def build_loop(config: ExploreConfig, env: TabletopEnv, memory: Memory, out: Pat
     """The loop `config` describes, over `env`: which describer, explorer and verifier, and their knobs."""
     objects = env.objects
     tools = ActionTools(env, env.workspace, seed=config.seed)
-    effects = SkillEffectModel(env.workspace)
+    effects = SkillEffectModel()
     loop_config = LoopConfig(
         max_skills=config.max_skills,
         history=config.history,

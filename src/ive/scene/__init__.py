@@ -14,7 +14,7 @@ from .graph import (
     SceneGraphError,
     SceneGraphParseError,
 )
-from .memory import Memory, MemoryStoreError, Retrieved, Transition
+from .memory import Memory, MemoryStoreError, Retrieved, TransitionRecord
 
 __all__ = [
     "DEFAULT_RELATIONS",
@@ -28,6 +28,6 @@ __all__ = [
     "Memory",
     "MemoryStoreError",
     "Retrieved",
-    "Transition",
+    "TransitionRecord",
     "edit_distance",
 ]

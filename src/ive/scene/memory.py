@@ -13,7 +13,7 @@ API, all of it:
     memory.add_transition(before, skills, after, outcome, step=None)
     memory.retrieve(graph, tau, limit=None)  # [Retrieved], distance < tau, nearest first
     memory.distances(graph)                  # edit distance to every stored graph, in visit order
-    memory.transitions(last=h)               # [Transition], the h most recent, oldest first
+    memory.transitions(last=h)               # [TransitionRecord], the h most recent, oldest first
     len(memory), graph in memory, memory.visits(graph), iter(memory), memory.close()
 """
 
@@ -54,7 +54,7 @@ class Retrieved:
 
 
 @dataclass(frozen=True)
-class Transition:
+class TransitionRecord:
     """G_t, the skills executed from it (canonical skill text), G_{t+1}, and what came of them."""
 
     before: SceneGraph
@@ -84,7 +84,7 @@ class Memory:
         self._visits = np.zeros(0, np.uint32)
         self._first = np.zeros(0, np.int64)
         self._last = np.zeros(0, np.int64)
-        self._transitions: list[Transition] = []
+        self._transitions: list[TransitionRecord] = []
 
     @classmethod
     def open(
@@ -202,15 +202,15 @@ class Memory:
         after: SceneGraph,
         outcome: Outcome,
         step: int | None = None,
-    ) -> Transition:
+    ) -> TransitionRecord:
         """Record that executing `skills` from `before` led to `after`, with `outcome`.
 
-        Does not count visits (call `add` for that). Returns the stored `Transition`.
+        Does not count visits (call `add` for that). Returns the stored `TransitionRecord`.
 
         Raises:
             TypeError: `skills` is a bare string or holds non-strings, or `outcome` is not JSON.
         """
-        transition = Transition(before, _check_skills(skills), after, _check_outcome(outcome), _check_step(step))
+        transition = TransitionRecord(before, _check_skills(skills), after, _check_outcome(outcome), _check_step(step))
         if self._store is not None:
             self._store.insert_transition(transition)
         self._transitions.append(transition)
@@ -245,7 +245,7 @@ class Memory:
         row = self._row(graph)
         return 0 if row is None else int(self._visits[row])
 
-    def transitions(self, last: int | None = None) -> list[Transition]:
+    def transitions(self, last: int | None = None) -> list[TransitionRecord]:
         """The transition history, oldest first; only the `last` most recent when given."""
         if last is None:
             return list(self._transitions)
@@ -364,9 +364,9 @@ def _graph_from_json(text: str, relations: RelationVocabulary) -> SceneGraph:
     return SceneGraph(nodes, edges, relations)
 
 
-def _transition_from_row(row: tuple[str, str, str, str, int | None], relations: RelationVocabulary) -> Transition:
+def _transition_from_row(row: tuple[str, str, str, str, int | None], relations: RelationVocabulary) -> TransitionRecord:
     before, skills, after, outcome, step = row
-    return Transition(
+    return TransitionRecord(
         _graph_from_json(before, relations),
         tuple(json.loads(skills)),
         _graph_from_json(after, relations),
@@ -455,7 +455,7 @@ class _Store:
             (visits, first_or_null, last_or_null, row + 1),
         )
 
-    def insert_transition(self, t: Transition) -> None:
+    def insert_transition(self, t: TransitionRecord) -> None:
         self._db.execute(
             "INSERT INTO transitions (before, skills, after, outcome, step) VALUES (?, ?, ?, ?, ?)",
             (_graph_json(t.before), _dumps(list(t.skills)), _graph_json(t.after), _dumps(t.outcome), t.step),

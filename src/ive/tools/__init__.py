@@ -1,32 +1,24 @@
 """Action Tools: the skill language the Explorer writes and the tools that execute it on a robot.
 
-`skills` is pure text (parse, format, the prompt's action-types block); `actions` turns a skill
-into pick-place points from perception and runs it on an `ive.world.Robot`. A new tool is one
-`ToolSpec` registered in a `ToolRegistry` (prompt and parser) and one `ActionTools.register`
-(placement and check); nothing else changes.
+- `skills`: pure text: parameters, `ToolSpec`, `Skill`, the tolerant parser (`ToolRegistry`).
+- `tool`: `Tool` (one tool as one object: spec, placement, check, imagined effect, the skills it
+  offers) and `ToolBox` (the tools of a run; explorers, the grammar and the executor ask it).
+- `relation`, `grid`, `arrange`: the paper's three tools; `rotate`: a fourth, off by default.
+- `catalog`: the tools known by name, `DEFAULT_TOOLS` (the paper's three), `parse_skills`.
+- `actions`: `ActionTools`, which executes a skill on an `ive.world.Robot` from perception.
+
+A new tool is one `Tool` subclass added to a `ToolBox` (or named with `register_tool`); nothing
+else changes (README, "Extending ive").
 """
 
-from ive.tools.actions import (
-    DIRECTIONS,
-    RELATION_OFFSET,
-    ActionTools,
-    Check,
-    Failure,
-    FailureKind,
-    Placement,
-    SkillOutcome,
-)
+from ive.tools.actions import ActionTools
+from ive.tools.arrange import ARRANGE_TOOL, ArrangeTool
+from ive.tools.catalog import DEFAULT_TOOLS, PAPER_TOOLS, known_tools, parse_skills, register_tool, tool_box
+from ive.tools.grid import GRID_TOOL, GridTool
+from ive.tools.outcomes import Failure, FailureKind, SkillOutcome
+from ive.tools.relation import DIRECTIONS, RELATION_TOOL, RELATIONS, RelationTool
+from ive.tools.rotate import ROTATE_TOOL, RotateTool
 from ive.tools.skills import (
-    ARRANGE_TOOL,
-    BEHIND,
-    DEFAULT_TOOLS,
-    GRID_TOOL,
-    IN_FRONT_OF,
-    RELATION_TOOL,
-    RELATIONS,
-    STACKED_ON,
-    TO_THE_LEFT_OF,
-    TO_THE_RIGHT_OF,
     CellParam,
     ChoiceParam,
     NumberParam,
@@ -39,39 +31,48 @@ from ive.tools.skills import (
     ToolRegistry,
     ToolSpec,
     format_skills,
-    parse_skills,
 )
+from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, OnTop, Tool, ToolBox
 
 __all__ = [
-    "DIRECTIONS",
-    "RELATION_OFFSET",
-    "ActionTools",
-    "Check",
-    "Failure",
-    "FailureKind",
-    "Placement",
-    "SkillOutcome",
     "ARRANGE_TOOL",
-    "BEHIND",
     "DEFAULT_TOOLS",
+    "DIRECTIONS",
     "GRID_TOOL",
-    "IN_FRONT_OF",
+    "PAPER_TOOLS",
     "RELATIONS",
     "RELATION_TOOL",
-    "STACKED_ON",
-    "TO_THE_LEFT_OF",
-    "TO_THE_RIGHT_OF",
+    "ROTATE_TOOL",
+    "ActionTools",
+    "ArrangeTool",
+    "AtPoint",
+    "Beside",
     "CellParam",
     "ChoiceParam",
+    "Cleared",
+    "Effect",
+    "Failure",
+    "FailureKind",
+    "GridTool",
+    "InPlace",
     "NumberParam",
     "ObjectParam",
+    "OnTop",
     "Param",
     "ParsedSkills",
+    "RelationTool",
+    "RotateTool",
     "Skill",
     "SkillError",
     "SkillErrorKind",
+    "SkillOutcome",
+    "Tool",
+    "ToolBox",
     "ToolRegistry",
     "ToolSpec",
     "format_skills",
+    "known_tools",
     "parse_skills",
+    "register_tool",
+    "tool_box",
 ]

@@ -3,11 +3,13 @@
 A skill is one call such as ``move(yellow block, Stacked On, red round)``, ``move(yellow block, B8)``
 or ``arrange(yellow block)`` (the paper's Action Types). Each form is a `ToolSpec` in a
 `ToolRegistry`; registering a new spec adds it to the prompt's ``<ACTION_TYPES>`` block and to the
-parser with no change elsewhere (the paper: "the model may extend this vocabulary").
+parser with no change elsewhere (the paper: "the model may extend this vocabulary"). The specs of the
+tools ive ships live with their tools (`ive.tools.relation`, `grid`, `arrange`, `rotate`).
 
 This module knows nothing of robots, cameras, simulators or models: it is text in, typed skills out.
 
-Parsing rules (`parse_skills`), one skill per line as models actually write them:
+Parsing rules (`ToolRegistry.parse`; `ive.tools.parse_skills` with the default tools), one skill per
+line as models actually write them:
 
 - leading numbering or bullets (``1.``, ``2)``, ``-``, ``*``, ``Step 3:``), backticks, quotes,
   ``**bold**``, underscores for spaces (``red_cross``), any case and stray whitespace are tolerated;
@@ -27,33 +29,14 @@ Parsing rules (`parse_skills`), one skill per line as models actually write them
 from __future__ import annotations
 
 import difflib
+import math
 import re
 from abc import ABC, abstractmethod
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-from ive.scene.graph import BEHIND, IN_FRONT_OF, STACKED_ON, TO_THE_LEFT_OF, TO_THE_RIGHT_OF
 from ive.world import GRID_COLUMNS, GRID_ROWS
-
-RELATIONS = (IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, STACKED_ON)
-"""The Relation-Based Placement tool's relations, in the paper's order and spelling."""
-
-_RELATION_ALIASES = {
-    "on": STACKED_ON,
-    "ontopof": STACKED_ON,
-    "stackedontopof": STACKED_ON,
-    "stacked": STACKED_ON,
-    "infront": IN_FRONT_OF,
-    "frontof": IN_FRONT_OF,
-    "behindof": BEHIND,
-    "leftof": TO_THE_LEFT_OF,
-    "toleft": TO_THE_LEFT_OF,
-    "left": TO_THE_LEFT_OF,
-    "rightof": TO_THE_RIGHT_OF,
-    "toright": TO_THE_RIGHT_OF,
-    "right": TO_THE_RIGHT_OF,
-}
 
 _STRIP_CHARS = " \t\"'`\u2018\u2019\u201c\u201d*[]{}<>"
 
@@ -168,9 +151,12 @@ class NumberParam(Param):
     high: float = float("inf")
 
     def read(self, text: str, objects: tuple[str, ...]) -> str:
-        key = normalize_name(text).removesuffix("degrees").removesuffix("deg").strip()
+        key = " ".join(text.strip(_STRIP_CHARS).lower().split())  # not normalize_name: it drops a minus sign
+        key = key.removesuffix("degrees").removesuffix("deg").removesuffix("\u00b0").strip()
         try:
             value = float(key)
+            if not math.isfinite(value):
+                raise ValueError(key)
         except ValueError:
             raise ArgumentError(
                 SkillErrorKind.BAD_ARGUMENT, f"expected a number for {self.name}, got {text!r}"
@@ -236,7 +222,7 @@ class Skill:
     """One skill the Explorer writes: a registered tool applied to the object it moves.
 
     Attributes:
-        tool: registered tool name (``"relation"``, ``"grid"``, ``"arrange"``, or an added one).
+        tool: registered tool name (``"relation"``, ``"grid"``, ``"arrange"``, ``"rotate"`` or an added one).
         obj: the object moved (canonical name from the scene's objects).
         args: the remaining arguments, canonical: ``("Stacked On", "red round")``, ``("B8",)``, ``()``.
     """
@@ -260,16 +246,6 @@ class Skill:
             if isinstance(param, ObjectParam):
                 return value
         return None
-
-    @property
-    def relation(self) -> str | None:
-        """The relation of a relation skill, else None."""
-        return self.args[0] if self.tool == "relation" and self.args else None
-
-    @property
-    def cell(self) -> str | None:
-        """The grid cell of a grid skill, else None."""
-        return self.args[0] if self.tool == "grid" and self.args else None
 
     @property
     def objects(self) -> tuple[str, ...]:
@@ -474,45 +450,6 @@ def _clean_argument(text: str) -> str:
 def _count_word(n: int) -> str:
     words = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine")
     return words[n] if n < len(words) else str(n)
-
-
-# --- the paper's three tools ------------------------------------------------------------------
-
-RELATION_TOOL = ToolSpec(
-    name="relation",
-    verb="move",
-    params=(
-        ObjectParam("obj_a"),
-        ChoiceParam("RELATION", RELATIONS, tuple(sorted(_RELATION_ALIASES.items())), error_kind="unknown_relation"),
-        ObjectParam("obj_b"),
-    ),
-    description=("Moves one object to a position relative to another.",),
-    example=("white cup", STACKED_ON, "red plate"),
-)
-
-GRID_TOOL = ToolSpec(
-    name="grid",
-    verb="move",
-    params=(ObjectParam("obj_a"), CellParam("GRID_ID")),
-    description=("Moves an object to a grid location on the image.",),
-    example=("blue ball", "B3"),
-)
-
-ARRANGE_TOOL = ToolSpec(
-    name="arrange",
-    verb="arrange",
-    params=(ObjectParam("obj_a"),),
-    description=("Pick up the objects and organize them in a clear area on the Workspace.",),
-    example=("red block",),
-)
-
-DEFAULT_TOOLS = ToolRegistry((RELATION_TOOL, GRID_TOOL, ARRANGE_TOOL))
-"""The paper's Action Types: relation-based placement, region-based placement and the arranger."""
-
-
-def parse_skills(text: str, objects: Iterable[str], tools: ToolRegistry = DEFAULT_TOOLS) -> ParsedSkills:
-    """Read the Explorer's action sequence into typed skills and recorded errors (see module docstring)."""
-    return tools.parse(text, objects)
 
 
 def format_skills(skills: Iterable[Skill]) -> str:

@@ -1,0 +1,63 @@
+"""The tools ive knows by name, and the default tool box: the paper's three Action Types.
+
+A run names its tools (`--tools relation,grid,arrange,rotate`); `tool_box` builds them over the
+run's workspace. `register_tool` adds a tool a user wrote, so it can be named the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+from ive.tools.arrange import ArrangeTool
+from ive.tools.grid import GridTool
+from ive.tools.relation import RelationTool
+from ive.tools.rotate import RotateTool
+from ive.tools.skills import ParsedSkills, ToolRegistry
+from ive.tools.tool import Tool, ToolBox
+from ive.world import DEFAULT_WORKSPACE, Workspace
+
+ToolFactory = Callable[[Workspace], Tool]
+"""Builds a tool over a workspace (the grid tool needs its cells; most tools ignore it)."""
+
+_FACTORIES: dict[str, ToolFactory] = {
+    "relation": lambda workspace: RelationTool(),
+    "grid": lambda workspace: GridTool(workspace),
+    "arrange": lambda workspace: ArrangeTool(),
+    "rotate": lambda workspace: RotateTool(),
+}
+
+PAPER_TOOLS = ("relation", "grid", "arrange")
+"""The paper's Action Types: relation-based placement, region-based placement and the arranger."""
+
+
+def register_tool(name: str, factory: ToolFactory) -> None:
+    """Make a tool known by `name` (for configs and `--tools`); a name registers once."""
+    if name in _FACTORIES:
+        raise ValueError(f"a tool named {name!r} is already known")
+    _FACTORIES[name] = factory
+
+
+def known_tools() -> tuple[str, ...]:
+    return tuple(_FACTORIES)
+
+
+def tool_box(names: Iterable[str] = PAPER_TOOLS, workspace: Workspace = DEFAULT_WORKSPACE) -> ToolBox:
+    """The tools `names` (in that order) over `workspace`; ValueError naming the known tools otherwise."""
+    tools = []
+    for name in names:
+        if name not in _FACTORIES:
+            raise ValueError(f"unknown tool {name!r}; known tools: {', '.join(_FACTORIES)}")
+        tool = _FACTORIES[name](workspace)
+        if tool.name != name:
+            raise ValueError(f"the tool registered as {name!r} calls itself {tool.name!r}")
+        tools.append(tool)
+    return ToolBox(tools)
+
+
+DEFAULT_TOOLS = tool_box()
+"""The paper's three tools over the default workspace: what the agent uses unless told otherwise."""
+
+
+def parse_skills(text: str, objects: Iterable[str], tools: ToolRegistry = DEFAULT_TOOLS) -> ParsedSkills:
+    """Read the Explorer's action sequence into typed skills and recorded errors (see `ive.tools.skills`)."""
+    return tools.parse(text, objects)
