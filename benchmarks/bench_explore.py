@@ -17,21 +17,14 @@ from pathlib import Path
 
 from _runs import Job, parse_run_args, run_pairs
 from ive.compare import Stat, format_stat
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
+from ive.methods import config_for, explore
 
-METHODS = {
-    "ive": {},
-    "random": {"agent": "random"},
-    "no-memory": {"use_memory": False},
-    "no-verifier": {"use_verifier": False},
-    "rule": {"explorer": "rule"},
-}
+METHODS = ("ive", "random", "no-memory", "no-verifier", "rule")
 
 
 def run_one(job: Job) -> dict:
     method, seed, steps, root = job
-    config = ExploreConfig(steps=steps, seed=seed, save_frames=False, **METHODS[method])
+    config = config_for(method, steps=steps, seed=seed, save_frames=False)
     start = time.perf_counter()
     try:
         result = explore(config, Path(root) / f"{method}-{seed}")

@@ -24,8 +24,7 @@ from pathlib import Path
 
 from _runs import Job, parse_run_args, run_pairs
 from ive.compare import Stat, format_stat
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
+from ive.methods import config_for, explore
 from ive.runs.store import RunStore
 
 METHODS = ("random", "sac-rnd", "sac-re3")
@@ -33,7 +32,7 @@ METHODS = ("random", "sac-rnd", "sac-re3")
 
 def run_one(job: Job) -> dict:
     method, seed, steps, root = job
-    config = ExploreConfig(agent=method, steps=steps, seed=seed, save_frames=False)
+    config = config_for(method, steps=steps, seed=seed, save_frames=False)
     out = Path(root) / f"{method}-{seed}"
     start = time.perf_counter()
     result = explore(config, out)

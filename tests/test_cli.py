@@ -8,8 +8,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from ive.cli import app
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
+from ive.methods import config_for, explore
 from ive.runs.store import RunStore
 
 runner = CliRunner()
@@ -38,7 +37,7 @@ def test_compare_rejects_an_unknown_method_in_one_line(tmp_path: Path):
 
 def test_runs_steps_prints_each_interaction_with_its_poses(tmp_path: Path):
     out = tmp_path / "run"
-    explore(ExploreConfig(agent="random", steps=3, save_frames=False), out)
+    explore(config_for("random", steps=3, save_frames=False), out)
     result = runner.invoke(app, ["runs", "steps", str(out)])
     assert result.exit_code == 0, result.output
     records = [json.loads(line) for line in result.output.splitlines()]

@@ -36,8 +36,8 @@ from ive.compare import (
     Stat,
     compare,
     cost_cell,
+    method_agent,
     method_dirname,
-    method_overrides,
     metric_cell,
     parse_methods,
     parse_seeds,
@@ -46,9 +46,9 @@ from ive.compare import (
     receive_archive,
     run_job,
 )
+from ive.methods import config_for, explore, method_name
 from ive.report import comparison_page
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
+from ive.rl.settings import RLSettings
 from ive.runs.store import RunStore
 
 METHODS = ["ive", "random"]
@@ -230,7 +230,7 @@ def test_a_run_of_another_configuration_is_never_overwritten(comparison):
 def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
     out = tmp_path / "cmp"
     compare(["random"], [0], 3, "vima5", out, workers=0)
-    config = ExploreConfig(agent="random", seed=1, steps=3, save_frames=False)
+    config = config_for("random", seed=1, steps=3, save_frames=False)
 
     def interrupt(progress):
         if progress.step == 2:
@@ -315,7 +315,7 @@ def test_bad_methods_fail_before_anything_runs(tmp_path):
         (["ive@"], "names no model"),
         (["ive", "ive"], "named twice"),
         (["ive@ollama:a/b", "ive@ollama:a_b"], "share the directory"),
-        (["random+no-memory"], "combines with no ablation"),
+        (["random+no-memory"], "combines with no other method"),
         (["ive@nosuchkind:model"], "unknown model backend"),
     ):
         with pytest.raises(CompareError, match=message):
@@ -326,8 +326,8 @@ def test_bad_methods_fail_before_anything_runs(tmp_path):
 def test_method_names_are_the_configs_method_names():
     for method in ("ive", "random", "no-memory", "no-verifier", "rule", "no-memory+no-verifier", "ive@gpt-4o",
                    "ive@ollama:qwen2.5vl", "rule@ollama:qwen2.5vl", "no-memory@replay:/runs/a"):  # fmt: skip
-        assert ExploreConfig(**method_overrides(method)).method == method
-    assert method_overrides("sac-rnd") == {"agent": "sac-rnd"}
+        assert method_name(method_agent(method)) == method
+    assert method_agent("sac-rnd") == RLSettings(algorithm="rnd")
     assert method_dirname("ive@ollama:qwen2.5vl") == "ive--ollama_qwen2.5vl"
     for name in (method_dirname("ive@replay:/home/me/runs/x"), method_dirname("ive@" + "m" * 200)):
         assert not set(name) & set("@:/ ") and len(name) <= 80
@@ -337,7 +337,7 @@ def test_the_command_line_forms_of_methods_and_seeds():
     assert parse_methods("ive, random,ive@llamacpp:/m/q.gguf,mmproj=/m/p.gguf") == [
         "ive", "random", "ive@llamacpp:/m/q.gguf,mmproj=/m/p.gguf"
     ]  # fmt: skip
-    assert method_overrides(parse_methods("ive@llamacpp:/m/q.gguf,mmproj=/m/p.gguf")[0])["model"].endswith("p.gguf")
+    assert method_agent(parse_methods("ive@llamacpp:/m/q.gguf,mmproj=/m/p.gguf")[0]).model.endswith("p.gguf")
     assert parse_seeds("3") == 3 and parse_seeds("0,4,7") == [0, 4, 7] and parse_seeds("5-7") == [5, 6, 7]
     for bad in ("", "three", "0", "9-5"):
         with pytest.raises(CompareError):
@@ -351,7 +351,7 @@ def test_a_job_on_a_machine_without_the_shared_filesystem_ships_its_run_back(tmp
     root.mkdir()
     (root / ".compare-token").write_text("the driver's token\n")
     run_dir = root / "random" / "seed0"
-    config = ExploreConfig(agent="random", steps=2, save_frames=False)
+    config = config_for("random", steps=2, save_frames=False)
     job = Job("random", 0, str(run_dir), config.to_dict(), root=str(root), token="another driver's token")
     result = run_job(job)
     assert result.status == RAN and result.archive is not None

@@ -15,8 +15,8 @@ import pytest
 from typer.testing import CliRunner
 
 from ive.cli import app
+from ive.methods import config_for, explore
 from ive.runs.config import ConfigError, ExploreConfig
-from ive.runs.explore import explore
 from ive.runs.store import RunStore
 from ive.runs.summary import read_metrics
 from ive.scene import SceneGraph
@@ -32,7 +32,7 @@ def cycles_of(out: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "ive"
-    explore(ExploreConfig(steps=8, episode_length=5), out)
+    explore(config_for("ive", steps=8, episode_length=5), out)
     return out
 
 
@@ -127,18 +127,23 @@ def _steps(out: Path) -> int:
 
 def test_resume_restores_the_world_where_it_was_left(tmp_path: Path):
     out = tmp_path / "run"
-    explore(ExploreConfig(steps=4, save_frames=False), out)
+    explore(config_for("ive", steps=4, save_frames=False), out)
     with RunStore.open(out / "run.sqlite") as store:
         store.set_meta("config", {**store.config, "steps": 6})
         last = list(store.steps())[-1]
-    from ive.runs.explore import _Session
+    from ive.methods import LoopSession, RunContext, make_world
+    from ive.runs import Recorder
 
-    config = ExploreConfig(steps=6, save_frames=False)
-    with RunStore.open(out / "run.sqlite") as store, _Session(config, out, store) as session:
-        session.restore()
-        poses = session.env.object_poses()
-        for name, pose in last.poses.items():
-            assert poses[name].position == pytest.approx(pose.position, abs=2e-3)
+    config = config_for("ive", steps=6, save_frames=False)
+    world = make_world(config.world, config.seed)
+    with RunStore.open(out / "run.sqlite") as store:
+        context = RunContext(config, out, store, world, Recorder(config, out, store, world))
+        with LoopSession(context) as session:
+            session.restore()
+    poses = world.object_poses()
+    world.close()
+    for name, pose in last.poses.items():
+        assert poses[name].position == pytest.approx(pose.position, abs=2e-3)
 
 
 @pytest.mark.parametrize(
@@ -170,8 +175,8 @@ def test_the_full_agent_retrieves_and_verifies(short_run: Path):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--steps", "0"], "steps must be at least 1"),
-        (["--agent", "smart"], "agent must be one of"),
+        (["--steps", "0"], "steps must be between 1 and 1,000,000, got 0"),
+        (["--agent", "smart"], "unknown method 'smart'; expected one of ive, random"),
         (["--explorer", "vlm"], "needs a model"),
         (["--resume", "/nonexistent/run"], "no config file"),
     ],
@@ -225,7 +230,7 @@ def test_the_symbolic_verifier_rejects_what_the_action_tools_cannot_plan():
 
 
 def test_a_random_scene_keeps_its_objects_across_episodes(tmp_path: Path):
-    config = ExploreConfig(preset=None, n_objects=4, seed=3, steps=4, episode_length=2, save_frames=False)
+    config = config_for("ive", preset=None, n_objects=4, seed=3, steps=4, episode_length=2, save_frames=False)
     explore(config, tmp_path / "random-scene")
     with RunStore.open(tmp_path / "random-scene" / "run.sqlite") as store:
         episodes = store.episodes()

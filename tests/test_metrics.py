@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from ive.metrics import (
     ExplorationSummary,
     InformationGain,
-    Interaction,
+    Step,
     channel_capacity,
     empowerment,
     episodes_of,
@@ -226,11 +226,11 @@ def test_blahut_arimoto_matches_a_grid_search_over_two_action_inputs(rows):
 # --- a whole run ------------------------------------------------------------------------------------
 
 RUN = [
-    Interaction(APART, "near(a, b)", NEAR_AB, episode=0),
-    Interaction(NEAR_AB, "stack(a, b)", A_ON_B, episode=0),
-    Interaction(A_ON_B, "stack(a, b)", A_ON_B, episode=0),
-    Interaction(APART, "stack(a, b)", A_ON_B, episode=1),
-    Interaction(A_ON_B, "stack(a, b)", A_ON_B, episode=1),
+    Step(APART, "near(a, b)", NEAR_AB, episode=0),
+    Step(NEAR_AB, "stack(a, b)", A_ON_B, episode=0),
+    Step(A_ON_B, "stack(a, b)", A_ON_B, episode=0),
+    Step(APART, "stack(a, b)", A_ON_B, episode=1),
+    Step(A_ON_B, "stack(a, b)", A_ON_B, episode=1),
 ]
 
 

@@ -22,9 +22,8 @@ from pathlib import Path
 
 import pytest
 
+from ive.methods import config_for, explore
 from ive.models import CACHE_FILENAME, CachedChatModel, from_spec
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
 from ive.runs.store import RunStore
 
 pytestmark = pytest.mark.slow
@@ -147,7 +146,7 @@ def refused_port(port: int) -> bool:
 def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     run_dir = tmp_path_factory.mktemp("recorded") / "run"
     with fake_vlm() as server:
-        config = ExploreConfig(steps=4, model=f"openai-compat:fake-vlm@{server.url}", save_frames=False)
+        config = config_for("ive", steps=4, model=f"openai-compat:fake-vlm@{server.url}", save_frames=False)
         explore(config, run_dir)
         requests, port = server.requests, server.port
     assert refused_port(port), "the fake VLM server should be gone before the replay"
@@ -162,7 +161,7 @@ def test_a_recorded_run_replays_to_the_same_proposals_with_no_network(recorded_r
         assert recording.name == "fake-vlm"
 
     replay_dir = tmp_path / "replayed"
-    explore(ExploreConfig(steps=4, model=f"replay:{run_dir}", save_frames=False), replay_dir)
+    explore(config_for("ive", steps=4, model=f"replay:{run_dir}", save_frames=False), replay_dir)
 
     recorded, replayed = plans_of(run_dir), plans_of(replay_dir)
     assert replayed == recorded

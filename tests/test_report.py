@@ -28,9 +28,8 @@ import pytest
 from PIL import Image
 
 from ive.compare import compare
+from ive.methods import config_for, explore
 from ive.report import REPORT_FILE, ReportError, comparison_page, write_report
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import explore
 from ive.runs.store import CallRecord, CycleRecord, RunStore
 
 TAB_BLUE, TAB_ORANGE = (31, 119, 180), (255, 127, 14)
@@ -122,7 +121,7 @@ def test_an_interrupted_run_reports_what_it_has(tmp_path: Path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        explore(ExploreConfig(agent="random", steps=5, save_frames=False), out, interrupt)
+        explore(config_for("random", steps=5, save_frames=False), out, interrupt)
     page = write_report(out).read_text()
     assert "interrupted: 2 of 5 interactions" in page and "(so far)" in page
     assert "Frames were not saved" in page

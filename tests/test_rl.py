@@ -17,9 +17,9 @@ import pytest
 from typer.testing import CliRunner
 
 from ive.cli import app
+from ive.methods import config_for, explore, resume
 from ive.rl import RLExtraMissingError, RLSettings, require_rl
-from ive.runs.config import ExploreConfig
-from ive.runs.explore import episode_seed, explore, resume
+from ive.runs.recorder import episode_seed
 from ive.runs.store import RunStore
 
 SKIP_REASON = "the RL baselines need the rl extra: pip install -e '.[rl]'"
@@ -57,9 +57,9 @@ def test_without_the_extra_an_rl_agent_gets_a_one_line_install_hint(tmp_path: Pa
 
 
 def test_settings_scale_learning_starts_with_the_budget():
-    assert RLSettings.for_config(ExploreConfig(agent="sac-rnd", steps=400)).learning_starts == 50
-    assert RLSettings.for_config(ExploreConfig(agent="sac-rnd", steps=30)).learning_starts == 10
-    assert RLSettings.for_config(ExploreConfig(agent="sac-re3", steps=5000)).learning_starts == 100
+    assert RLSettings.for_config(config_for("sac-rnd", steps=400)).learning_starts == 50
+    assert RLSettings.for_config(config_for("sac-rnd", steps=30)).learning_starts == 10
+    assert RLSettings.for_config(config_for("sac-re3", steps=5000)).learning_starts == 100
 
 
 def test_rl_actions_map_to_the_workspace_as_the_gym_env_maps_them():
@@ -133,7 +133,7 @@ def test_re3_rewards_a_novel_observation_more_than_one_repeated_in_the_buffer(sb
 
 def test_sac_rnd_learns_online_and_records_every_interaction(sb3, tmp_path: Path):
     out = tmp_path / "rnd"
-    config = ExploreConfig(agent="sac-rnd", steps=30, episode_length=15, save_frames=False)
+    config = config_for("sac-rnd", steps=30, episode_length=15, save_frames=False)
     result = explore(config, out)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics == json.loads(json.dumps(result.metrics))
@@ -160,7 +160,7 @@ def test_sac_rnd_learns_online_and_records_every_interaction(sb3, tmp_path: Path
 
 def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3, tmp_path: Path):
     out = tmp_path / "re3"
-    config = ExploreConfig(agent="sac-re3", steps=30, episode_length=20, save_frames=False)
+    config = config_for("sac-re3", steps=30, episode_length=20, save_frames=False)
 
     def interrupt_at(step: int):
         def on_progress(progress):
@@ -178,13 +178,18 @@ def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3
     assert state["recorded"] == 13 and state["buffered"] == 12  # the 13th was recorded, not yet stored
     with RunStore.open(out / "run.sqlite") as store:
         left = list(store.steps())[-1]
+        from ive.methods import make_world
         from ive.rl import RLSession
+        from ive.runs import Recorder
 
-        with RLSession(config, out, store) as session:  # what resuming does first: the world as it was left
+        world = make_world(config.world, config.seed)
+        recorder = Recorder(config, out, store, world)
+        with RLSession(config, out, store, world, recorder) as session:  # what resuming does first
             session.restore()
             session.gym_env.reset()
-            for name, pose in session.env.object_poses().items():
+            for name, pose in world.object_poses().items():  # the world as it was left
                 assert np.allclose(pose.position, left.poses[name].position, atol=1e-6), name
+        world.close()
     with pytest.raises(KeyboardInterrupt):
         resume(out, on_progress=interrupt_at(22))  # into the second episode
     assert checkpoint_state()["recorded"] == 22
@@ -205,13 +210,13 @@ def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3
 
 def test_pretraining_steps_train_the_learner_but_are_not_recorded(sb3, tmp_path: Path):
     out = tmp_path / "pre"
-    config = ExploreConfig(agent="sac-rnd", steps=8, episode_length=8, pretrain_steps=12, save_frames=False)
+    config = config_for("sac-rnd", steps=8, episode_length=8, pretrain_steps=12, save_frames=False)
     result = explore(config, out)
     assert result.metrics["interactions"] == 8 and result.metrics["episodes"] == 1
     with RunStore.open(out / "run.sqlite") as store:
         stats = store.get_meta("rl_stats")
         cycles = [c.record for c in store.cycles()]
-        assert store.config["pretrain_steps"] == 12 and store.get_meta("rl")["pretrain_steps"] == 12
+        assert store.config["agent"]["pretrain_steps"] == 12 and store.get_meta("rl")["pretrain_steps"] == 12
         assert store.episodes()[0].seed == episode_seed(config.seed, 0)  # the recorded layouts are the usual ones
     assert stats["pretrain_steps"] == 12 and stats["env_steps"] == 20 and stats["recorded_steps"] == 8
     assert stats["gradient_steps"] == 20 - 10  # learning_starts 10 (of all 20 steps), then one per step

@@ -47,27 +47,33 @@ def explore(
     agent: Annotated[
         str,
         typer.Option(
-            help="ive (imagine-verify-execute), random (random tool selector), or an RL baseline: sac-rnd, sac-re3 "
-            "(extra 'rl')."
+            help="The method: ive (imagine-verify-execute), random (random tool selector), rule, no-memory, "
+            "no-verifier (ablations, combined with '+'), sac-rnd, sac-re3 (RL baselines, extra 'rl'), or any "
+            "registered method."
         ),
     ] = "ive",
     explorer: Annotated[
-        str, typer.Option(help="'auto' (VLM if --model, else symbolic), 'symbolic', 'vlm', or 'rule'.")
-    ] = "auto",
+        str | None,
+        typer.Option(help="'auto' (VLM if --model, else symbolic), 'symbolic', 'vlm', 'rule' or 'random'."),
+    ] = None,
     model: Annotated[
         str | None,
         typer.Option(help="Model backend spec: gpt-4o, ollama:qwen2.5vl, vllm:M@URL, llamacpp:PATH, replay:DIR."),
+    ] = None,
+    tools: Annotated[
+        str | None,
+        typer.Option(help="Action tools, comma-separated (default relation,grid,arrange; also rotate)."),
     ] = None,
     no_memory: Annotated[
         bool, typer.Option("--no-memory", help="Ablation: no retrieval, no learned corrections.")
     ] = False,
     no_verifier: Annotated[bool, typer.Option("--no-verifier", help="Ablation: execute proposals unverified.")] = False,
-    max_skills: Annotated[int, typer.Option(help="N: most skills per proposal.")] = 3,
+    max_skills: Annotated[int | None, typer.Option(help="N: most skills per proposal (default 3).")] = None,
     lookahead: Annotated[
-        int, typer.Option(help="Skills the offline symbolic explorer imagines ahead (at most N).")
-    ] = 1,
-    history: Annotated[int, typer.Option(help="h: recent transitions the Verifier sees.")] = 5,
-    tau: Annotated[float, typer.Option(help="Retrieval threshold on graph edit distance.")] = 3.0,
+        int | None, typer.Option(help="Skills the offline symbolic explorer imagines ahead, at most N (default 1).")
+    ] = None,
+    history: Annotated[int | None, typer.Option(help="h: recent transitions the Verifier sees (default 5).")] = None,
+    tau: Annotated[float | None, typer.Option(help="Retrieval threshold on graph edit distance (default 3).")] = None,
     replans: Annotated[
         int | None,
         typer.Option(help="Replans after a Verifier NO before falling back (default: 2 with a model, 10 offline)."),
@@ -76,8 +82,8 @@ def explore(
     oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,
     pretrain_steps: Annotated[
-        int, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
-    ] = 0,
+        int | None, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
+    ] = None,
     resume: Annotated[
         Path | None, typer.Option(help="Continue the interrupted run in this directory (other options ignored).")
     ] = None,
@@ -87,11 +93,12 @@ def explore(
     With no model configured this runs the embedded offline symbolic reasoner (no API key, no server,
     no GPU). Interrupt with Ctrl-C at any time and continue with --resume DIR.
     """
+    from ive.methods import RunError, config_for, method_name, parse_method
+    from ive.methods import explore as run_explore
+    from ive.methods import resume as run_resume
     from ive.models.base import ModelError
     from ive.runs.config import ConfigError, ExploreConfig
-    from ive.runs.explore import CONFIG_FILE, RunError
-    from ive.runs.explore import explore as run_explore
-    from ive.runs.explore import resume as run_resume
+    from ive.runs.recorder import CONFIG_FILE
     from ive.runs.store import RunStoreError
 
     target = resume
@@ -99,27 +106,38 @@ def explore(
         if resume is not None:
             config = ExploreConfig.load(resume / CONFIG_FILE)
         else:
-            config = ExploreConfig(
+            knobs = {
+                "explorer": explorer,
+                "model": model,
+                "tools": tuple(t.strip() for t in tools.split(",") if t.strip()) if tools is not None else None,
+                "max_skills": max_skills,
+                "lookahead": lookahead,
+                "history": history,
+                "tau": tau,
+                "max_replans": replans,
+                "use_memory": False if no_memory else None,
+                "use_verifier": False if no_verifier else None,
+                "pretrain_steps": pretrain_steps,
+            }
+            knobs = {k: v for k, v in knobs.items() if v is not None}
+            method = parse_method(agent)
+            for knob in knobs:
+                if not hasattr(method, knob):
+                    flag = _KNOB_FLAGS.get(knob, "--" + knob.replace("_", "-"))
+                    raise ConfigError(f"{flag} does not apply to the method {agent!r}")
+            config = config_for(
+                agent,
                 preset=None if preset in (None, "none") else preset,
                 n_objects=n_objects,
+                oracle=oracle,
                 seed=seed,
                 steps=steps,
                 episode_length=episode_length,
-                agent=agent,
-                explorer=explorer,
-                model=model,
-                max_skills=max_skills,
-                lookahead=lookahead,
-                history=history,
-                tau=tau,
-                max_replans=replans,
-                use_memory=not no_memory,
-                use_verifier=not no_verifier,
-                oracle_level=oracle,
                 save_frames=frames,
-                pretrain_steps=pretrain_steps,
+                **knobs,
             )
-            target = out or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{config.method.replace('@', '-')}"
+            stem = method_name(config.agent).replace("@", "-")
+            target = out or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{stem}"
         _banner(config, target, resuming=resume is not None)
         with _progress(config.steps) as update:
             result = run_resume(target, update) if resume is not None else run_explore(config, target, update)
@@ -135,19 +153,27 @@ def explore(
     _print_result(result)
 
 
+_KNOB_FLAGS = {"max_replans": "--replans", "use_memory": "--no-memory", "use_verifier": "--no-verifier"}
+
+
 def _banner(config, target: Path, resuming: bool) -> None:
+    from ive.methods import LoopAgent, method_name
+
     verb = "resuming" if resuming else "exploring"
-    if config.model is None:
-        brain = {
-            "ive": "[yellow]offline symbolic reasoner (no VLM)[/]",
-            "random": "random tool selector",
-        }.get(config.agent, "SAC with an intrinsic reward (no VLM)")
+    agent = config.agent
+    if not config.offline:
+        brain = f"model [cyan]{agent.model_label}[/]"
+    elif isinstance(agent, LoopAgent) and agent.explorer == "random":
+        brain = "random tool selector"
+    elif isinstance(agent, LoopAgent):
+        brain = "[yellow]offline symbolic reasoner (no VLM)[/]"
+    elif agent.kind == "rl":
+        brain = "SAC with an intrinsic reward (no VLM)"
     else:
-        brain = f"model [cyan]{config.model}[/]"
-    scene = config.preset or f"{config.n_objects} random objects"
+        brain = f"{agent.kind} agent (no VLM)"
     console.print(
-        f"ive: {verb} [bold]{config.method}[/] on {scene}, {config.steps} interactions, seed {config.seed}; "
-        f"{brain}\nrun directory: {target}",
+        f"ive: {verb} [bold]{method_name(agent)}[/] on {config.world.scene}, {config.steps} interactions, "
+        f"seed {config.seed}; {brain}\nrun directory: {target}",
         highlight=False,
     )
 
@@ -249,7 +275,7 @@ def compare(
                 save_frames=frames,
                 episode_length=episode_length,
                 on_progress=update,
-                options={"n_objects": n_objects, "oracle_level": oracle},
+                options={"n_objects": n_objects, "oracle": oracle},
                 rl_pretrain_steps=pretrain_steps,
             )
     except (CompareError, ConfigError) as error:
@@ -318,7 +344,7 @@ def report_command(
 @runs_app.command("steps")
 def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore`.")]) -> None:
     """Print a run's interactions as JSON lines (step, episode, graphs, poses, skills, outcomes)."""
-    from ive.runs.explore import STORE_FILE
+    from ive.runs.recorder import STORE_FILE
     from ive.runs.store import RunStore, RunStoreError
 
     try:

@@ -7,7 +7,7 @@ Reference: "Evaluation Metrics for Exploration Capability", Appendix A of the IV
 Lidayan et al. (2025), "Intrinsically-motivated humans and agents in open-world exploration". All logarithms
 are natural, so entropies, information gains and empowerments are in nats.
 
-A run is a sequence of `Interaction`s: per interaction, the evaluation state before the action, the action, the
+A run is a sequence of `Step`s: per interaction, the evaluation state before the action, the action, the
 evaluation state after it, and the episode it belongs to. `summarize(interactions)` computes every metric at once.
 """
 
@@ -32,7 +32,7 @@ _TINY = np.finfo(np.float64).tiny
 
 
 @dataclass(frozen=True)
-class Interaction:
+class Step:
     """One logged step of exploration: in `state` the agent did `action` and the scene became `next_state`.
 
     `episode` identifies the episode (a reset of the scene starts a new one). Within an episode each interaction
@@ -244,7 +244,7 @@ def _empirical_channel(by_action: dict[Action, Counter[State]]) -> np.ndarray:
 # --- a whole run ----------------------------------------------------------------------------------
 
 
-def visited_states(interactions: Iterable[Interaction]) -> list[State]:
+def visited_states(interactions: Iterable[Step]) -> list[State]:
     """The states a run visited, in order: each episode's first `state`, then every `next_state`.
 
     This is the sequence that unique scene graphs, the growth curve and state entropy are computed over in
@@ -261,13 +261,13 @@ def visited_states(interactions: Iterable[Interaction]) -> list[State]:
     return states
 
 
-def episodes_of(interactions: Iterable[Interaction]) -> list[list[Interaction]]:
+def episodes_of(interactions: Iterable[Step]) -> list[list[Step]]:
     """Interactions split into episodes, in run order; an episode is a maximal run of one `episode` id.
 
     Raises ValueError when an episode id comes back after another episode began (interleaved logs), since the
     order of episodes is what information gain counts over.
     """
-    episodes: list[list[Interaction]] = []
+    episodes: list[list[Step]] = []
     finished: set[int] = set()
     for i, interaction in enumerate(interactions):
         if episodes and episodes[-1][-1].episode == interaction.episode:
@@ -320,11 +320,11 @@ class ExplorationSummary:
 
 
 def summarize(
-    interactions: Sequence[Interaction],
+    interactions: Sequence[Step],
     tolerance: float = DEFAULT_TOLERANCE,
     max_iterations: int = DEFAULT_MAX_ITERATIONS,
 ) -> ExplorationSummary:
-    """All exploration metrics of a run of `Interaction`s (Appendix A of the paper).
+    """All exploration metrics of a run of `Step`s (Appendix A of the paper).
 
     - unique scene graphs, growth curve and state entropy over `visited_states(interactions)`;
     - information gain over the episodes (`episodes_of`), each episode the (state, action) pairs it took;
@@ -355,7 +355,7 @@ def summarize(
     )
 
 
-def _indices_of_next_states(interactions: Sequence[Interaction]) -> list[int]:
+def _indices_of_next_states(interactions: Sequence[Step]) -> list[int]:
     """Position in `visited_states(interactions)` of each interaction's `next_state`."""
     indices = []
     position = -1

@@ -43,8 +43,9 @@ from ive.compare import (
     references_of,
     summarize_metrics,
 )
+from ive.methods import method_name
 from ive.runs.config import ConfigError, ExploreConfig
-from ive.runs.explore import CONFIG_FILE, STORE_FILE
+from ive.runs.recorder import CONFIG_FILE, STORE_FILE
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, StepRecord
 from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics
 from ive.scene.graph import SceneGraph, SceneGraphError
@@ -249,7 +250,8 @@ def _read_run(out: Path) -> _Run:
         calls = tuple(store.model_calls())
         metrics = read_metrics(out)
         if metrics is None and steps and config is not None:  # an interrupted run: its metrics so far
-            metrics = metrics_of(config, steps, cycles, episodes, store.call_totals())
+            method = store.get_meta("method") or method_name(config.agent)
+            metrics = metrics_of(config, steps, cycles, episodes, store.call_totals(), method=method)
     complete = (
         metrics is not None
         and config is not None
@@ -262,7 +264,7 @@ def _read_run(out: Path) -> _Run:
 def run_page(out: Path) -> str:
     """The HTML report of the run directory `out`, complete or interrupted."""
     run = _read_run(Path(out))
-    method = run.meta.get("method") or (run.config.method if run.config else "run")
+    method = run.meta.get("method") or (method_name(run.config.agent) if run.config else "run")
     total = run.config.steps if run.config else len(run.steps)
     status = "complete" if run.complete else f"interrupted: {len(run.steps)} of {total} interactions"
     body = [

@@ -1,23 +1,27 @@
 """The interface between the agent and a world: what a robot observes and the one action it takes.
 
-The simulator implements `Robot`; a real arm would too. Nothing here knows about PyBullet, models
-or agents: these are plain data types and a protocol, so the agent and the action tools can drive
-either without change.
+Two protocols, and the plain data types they exchange:
 
-A real UR5e would implement `Robot` with an eye-to-hand RGB-D camera (one `CameraView` per
-camera, depth in metres, masks from a segmenter such as LangSAM, intrinsics from calibration) and
-`pick_place` through `ur_rtde`: `moveL` to a clearance height above the pick point, `moveUntilContact`
-down, switch the suction (or close the gripper), lift, `moveL` over the place point, descend until
-contact and release, then report what it saw in a `PickPlaceResult`.
+- `Robot`: what the agent and the action tools may use (objects, observe, pick-place). The
+  simulator implements it; a real arm would too (its docstring says how a UR5e would).
+- `GroundTruth`: a `Robot` that can also be reset to a seeded layout and measured (object poses,
+  the evaluation scene graph), which is what a run records and evaluates. Only the run recorder
+  reads it; the agent never does.
+
+Nothing here knows about PyBullet, models or agents, so the agent and the action tools can drive
+either kind of world without change.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, overload, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, overload, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ive.scene.graph import SceneGraph
 
 BACKGROUND_ID = -1
 """Segmentation value of pixels that show no object (table, floor, robot)."""
@@ -232,3 +236,50 @@ class Robot(Protocol):
     def pick_place(
         self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
     ) -> PickPlaceResult: ...
+
+
+@dataclass(frozen=True)
+class ObjectPose:
+    """Ground truth for one object: centre position (m), orientation quaternion (x, y, z, w), extent.
+
+    `extent_min` and `extent_max` are the corners of its axis-aligned bounding box in the world frame,
+    computed from the object's geometry (no collision margin).
+    """
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    extent_min: tuple[float, float, float]
+    extent_max: tuple[float, float, float]
+
+    @property
+    def extent(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        return (self.extent_min, self.extent_max)
+
+
+@runtime_checkable
+class GroundTruth(Robot, Protocol):
+    """A world a run can record and evaluate: a `Robot` that can be reset and measured. Never shown to the agent.
+
+    - ``workspace``: the tabletop region (`Workspace`).
+    - ``reset(seed)``: lay out a new scene from `seed` (same seed, same scene); returns `observe()`.
+    - ``object_poses()``: every object's ground-truth `ObjectPose`, by name.
+    - ``evaluation_graph()``: the evaluation scene graph of the scene now (the run's oracle).
+    - ``restore_poses(poses)``: put objects at recorded (position, orientation) poses, at rest.
+    - ``close()``: release what the world holds (a physics server, a connection).
+
+    `ive.sim.TabletopEnv` implements it; so can another simulator (VimaBench, say) or a real cell
+    with a motion-capture system. `ive.testing.check_robot` exercises an implementation.
+    """
+
+    @property
+    def workspace(self) -> Workspace: ...
+
+    def reset(self, seed: int | None = None) -> Observation: ...
+
+    def object_poses(self) -> Mapping[str, ObjectPose]: ...
+
+    def evaluation_graph(self) -> SceneGraph: ...
+
+    def restore_poses(self, poses: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> None: ...
+
+    def close(self) -> None: ...

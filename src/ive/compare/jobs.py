@@ -3,13 +3,12 @@ run they make; this module knows nothing of where a job runs (pool or Ray), aggr
 
 Every (method, seed) pair is one job that writes only its own run directory, `OUT/<method>/seed<k>/`,
 so jobs run in any order and a job that finds its run complete skips it, one that finds it partial
-resumes it. How a run explores is `ive.runs.explore`'s business.
+resumes it. Method names are `ive.methods`' registry's; how a run explores is the method's business.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import io
 import re
 import shutil
@@ -22,26 +21,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ive.runs.config import RL_AGENTS, ConfigError, ExploreConfig
-from ive.runs.explore import CONFIG_FILE, STORE_FILE, Progress, explore, resume
+from ive.methods import check_config, config_for, explore, get_method, parse_method, resume
+from ive.runs.config import AgentConfig, ConfigError, ExploreConfig
+from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
 from ive.runs.summary import read_metrics
 
 TOKEN_FILE = ".compare-token"
 """Written into OUT by the driver: a Ray worker that can read it shares the driver's filesystem."""
 
-METHODS: dict[str, dict[str, Any]] = {
-    "ive": {},
-    "random": {"agent": "random"},
-    "no-memory": {"use_memory": False},
-    "no-verifier": {"use_verifier": False},
-    "rule": {"explorer": "rule"},
-    "sac-rnd": {"agent": "sac-rnd"},
-    "sac-re3": {"agent": "sac-re3"},
-}
-"""The paper's methods and ablations, as the `ExploreConfig` fields that make them."""
-
 RANDOM_METHOD = "random"
-RL_METHODS = RL_AGENTS
+RL_METHODS = ("sac-rnd", "sac-re3")
+"""The baselines the ratios are taken to: the random tool selector and the RL baselines."""
 
 SKIPPED, RAN, RESUMED, FAILED, RUNNING, PENDING = "skipped", "ran", "resumed", "failed", "running", "pending"
 """Job statuses: finished before this call, run now, continued now, failed; and the two in-between ones."""
@@ -54,36 +44,18 @@ class CompareError(ValueError):
 # --- methods ---------------------------------------------------------------------------------------
 
 
-def method_overrides(method: str) -> dict[str, Any]:
-    """The `ExploreConfig` fields that make `method`: `ive`, `random`, `no-memory`, `rule`, `sac-rnd`, ...
-
-    Ablations combine with `+` (`no-memory+no-verifier`), as `ExploreConfig.method` writes them; a
-    model backend follows `@` (`ive@gpt-4o`, `ive@ollama:qwen2.5vl`, `rule@replay:DIR`).
-    """
-    name, at, model = method.strip().partition("@")
-    parts = [p.strip() for p in name.split("+")]
-    overrides: dict[str, Any] = {}
-    for part in parts:
-        if part not in METHODS:
-            raise CompareError(f"unknown method {part!r} in {method!r}; expected one of {', '.join(METHODS)}")
-        overrides.update(METHODS[part])
-    agent = overrides.get("agent", "ive")
-    if agent != "ive" and len(parts) > 1:
-        raise CompareError(f"{agent!r} combines with no ablation; got {method!r}")
-    if at:
-        if not model.strip():
-            raise CompareError(f"{method!r} names no model after '@' (e.g. ive@gpt-4o)")
-        if agent != "ive":
-            raise CompareError(f"{agent!r} uses no model; only the IVE loop and its ablations take '@MODEL'")
-        from ive.models import parse_spec
-        from ive.models.specs import ModelSpecError
-
-        try:
-            parse_spec(model.strip())
-        except ModelSpecError as error:
-            raise CompareError(f"{method}: {error}") from None
-        overrides["model"] = model.strip()
-    return overrides
+def method_agent(method: str) -> AgentConfig:
+    """The agent config `method` names (`ive.methods.parse_method`): `ive`, `random`, `no-memory`, `rule`,
+    `sac-rnd`, ...; ablations combine with `+` (`no-memory+no-verifier`), a model backend follows `@`
+    (`ive@gpt-4o`, `ive@ollama:qwen2.5vl`, `rule@replay:DIR`). CompareError when it names none."""
+    try:
+        agent = parse_method(method)
+        check = getattr(agent, "check", None)
+        if callable(check):
+            check()
+        return agent
+    except ConfigError as error:
+        raise CompareError(f"{method}: {error}" if method not in str(error) else str(error)) from None
 
 
 def parse_methods(text: str) -> list[str]:
@@ -212,11 +184,11 @@ def run_state(out: Path, config: ExploreConfig) -> str:
             existing = ExploreConfig.load(out / CONFIG_FILE)
         except ConfigError as error:
             raise CompareError(f"{out} holds an unreadable run: {error}") from None
-        mine, theirs = config.to_dict(), existing.to_dict()
+        mine, theirs = _flat(config.to_dict()), _flat(existing.to_dict())
         mine.pop("save_frames")
-        theirs.pop("save_frames")
+        theirs.pop("save_frames", None)
         if mine != theirs:
-            changed = ", ".join(f"{k}={theirs[k]!r}" for k in mine if mine[k] != theirs[k])
+            changed = ", ".join(f"{k}={theirs.get(k)!r}" for k in mine if mine[k] != theirs.get(k))
             raise CompareError(
                 f"{out} holds a run with {changed}, not this comparison's; use another --out or remove it"
             )
@@ -224,6 +196,17 @@ def run_state(out: Path, config: ExploreConfig) -> str:
     if metrics is not None and metrics.get("interactions") == config.steps:
         return "complete"
     return "partial"
+
+
+def _flat(record: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config record as dotted keys (``agent.tau``), for saying which setting differs."""
+    flat: dict[str, Any] = {}
+    for key, value in record.items():
+        if isinstance(value, Mapping):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = list(value) if isinstance(value, tuple) else value
+    return flat
 
 
 def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
@@ -319,6 +302,10 @@ def partial_archive(out: Path) -> bytes | None:
 # --- planning ------------------------------------------------------------------------------------
 
 
+_AGENT_OPTIONS = ("tau", "max_skills", "history", "lookahead", "max_replans", "tools")
+"""Shared options that only some agents have (the loop's); the others run without them."""
+
+
 def plan_jobs(
     methods: Sequence[str],
     seeds: int | Sequence[int],
@@ -348,22 +335,37 @@ def plan_jobs(
             raise CompareError(f"{method!r} and {dirs[name]!r} would share the directory {name!r}")
         dirs[name] = method
         dirnames[method] = name
-    method_fields = {method: method_overrides(method) for method in methods}
-    rl = [m for m in methods if method_fields[m].get("agent") in RL_AGENTS]
-    if rl and importlib.util.find_spec("torch") is None:
-        raise CompareError(f"{', '.join(rl)} need the extra 'rl': pip install 'ive[rl]'")
+    agents = {method: method_agent(method) for method in methods}
+    lacking: dict[str, list[str]] = {}  # install hint -> the methods that need it
+    for method in methods:
+        registered = get_method(method.partition("@")[0].split("+")[0].strip())
+        if registered.missing():
+            lacking.setdefault(registered.install, []).append(method)
+    for install, names in lacking.items():
+        raise CompareError(
+            f"{', '.join(names)} need the extra 'rl': {install}"
+            if "rl" in install
+            else f"{', '.join(names)} need modules that are not installed: {install}"
+        )
+    shared = dict(options or {})
     jobs = []
     for method in methods:
-        overrides = method_fields[method]
-        if overrides.get("agent") in RL_AGENTS and rl_pretrain_steps:
-            overrides["pretrain_steps"] = rl_pretrain_steps
+        knobs = {k: v for k, v in shared.items() if k not in _AGENT_OPTIONS or hasattr(agents[method], k)}
+        if rl_pretrain_steps and hasattr(agents[method], "pretrain_steps"):
+            knobs["pretrain_steps"] = rl_pretrain_steps
         for seed in seed_list:
-            fields = {**(options or {}), **overrides}
-            fields.update(seed=seed, steps=steps, preset=preset, save_frames=save_frames)
-            fields["episode_length"] = episode_length
             try:
-                config = ExploreConfig(**fields)
-            except (ConfigError, TypeError) as error:
+                config = config_for(
+                    method,
+                    seed=seed,
+                    steps=steps,
+                    preset=preset,
+                    save_frames=save_frames,
+                    episode_length=episode_length,
+                    **knobs,
+                )
+                check_config(config)
+            except ConfigError as error:
                 raise CompareError(f"{method}: {error}") from None
             run_dir = out / dirnames[method] / f"seed{seed}"
             state = run_state(run_dir, config)  # raises on a run of another configuration

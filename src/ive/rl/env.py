@@ -14,7 +14,7 @@ import numpy as np
 from gymnasium import spaces
 from PIL import Image
 
-from ive.runs.explore import pick_place_key
+from ive.runs.recorder import pick_place_key
 from ive.sim.gym_env import action_box, scale_action
 from ive.world import Workspace
 

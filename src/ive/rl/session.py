@@ -7,7 +7,7 @@ are recorded, so the same evaluation scene graphs and metrics come out of the st
 reward-free: SAC's only reward is the intrinsic one, recomputed for every sampled batch by
 `IntrinsicReplayBuffer`. Episodes are `config.episode_length` interactions from the seeded layouts
 `episode_seed(seed, episode)` (SB3 sees them as time-limit truncations, so values bootstrap across
-them). `config.pretrain_steps` reward-free steps come first, on layouts of their own
+them). `RLSettings.pretrain_steps` reward-free steps come first, on layouts of their own
 (`pretrain_seed`), and are not recorded as interactions.
 
 Checkpoints (`<run>/rl/`): the SB3 model, its replay buffer and the intrinsic module's state, every
@@ -34,9 +34,10 @@ import gymnasium as gym
 import numpy as np
 
 from ive.runs.config import ExploreConfig
-from ive.runs.explore import OnProgress, Recorder, episode_seed, make_env, put_world_back, robot_record, set_poses
+from ive.runs.recorder import OnProgress, Recorder, episode_seed, put_world_back, robot_record, set_poses
 from ive.runs.store import PoseRecord, RunStore
-from ive.tools import FailureKind
+from ive.tools.outcomes import FailureKind
+from ive.world import GroundTruth
 
 from .settings import RLSettings, require_rl
 
@@ -61,9 +62,9 @@ def pretrain_seed(seed: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, episode, 1]).generate_state(1)[0])
 
 
-def make_intrinsic(agent: str, obs_shape: tuple[int, int, int], capacity: int, settings: RLSettings, seed: int):
-    """The intrinsic reward of `agent` (``sac-rnd`` or ``sac-re3``)."""
-    if agent == "sac-rnd":
+def make_intrinsic(obs_shape: tuple[int, int, int], capacity: int, settings: RLSettings, seed: int):
+    """The intrinsic reward of `settings.algorithm` (``rnd`` or ``re3``)."""
+    if settings.algorithm == "rnd":
         return RND(
             obs_shape,
             features=settings.rnd_features,
@@ -72,7 +73,7 @@ def make_intrinsic(agent: str, obs_shape: tuple[int, int, int], capacity: int, s
             gamma=settings.rnd_gamma,
             seed=seed,
         )
-    if agent == "sac-re3":
+    if settings.algorithm == "re3":
         return RE3(
             obs_shape,
             capacity,
@@ -82,7 +83,7 @@ def make_intrinsic(agent: str, obs_shape: tuple[int, int, int], capacity: int, s
             rho=settings.re3_rho,
             seed=seed,
         )
-    raise ValueError(f"not an RL agent: {agent!r}")
+    raise ValueError(f"not an intrinsic reward: {settings.algorithm!r}")
 
 
 class _SAC(SAC):
@@ -141,24 +142,25 @@ class RLSession:
     Use as a context manager: ``restore()`` when resuming, then ``run(on_progress)``.
     """
 
-    def __init__(self, config: ExploreConfig, out: Path, store: RunStore, settings: RLSettings | None = None) -> None:
+    def __init__(
+        self, config: ExploreConfig, out: Path, store: RunStore, world: GroundTruth, recorder: Recorder
+    ) -> None:
         require_rl()
         self.config = config
         self.out = Path(out)
         self.store = store
-        self.settings = settings or RLSettings.for_config(config)
+        self.settings = RLSettings.for_config(config)
         self._threads = torch.get_num_threads()
         torch.set_num_threads(self.settings.torch_threads)
-        self.env = make_env(config)
+        self.env = world
         try:
-            self.recorder = Recorder(config, self.out, store, self.env)
-            self.capacity = max(1, config.steps + config.pretrain_steps)
+            self.recorder = recorder
+            self.capacity = max(1, config.steps + self.settings.pretrain_steps)
             self.intrinsic: IntrinsicReward = self._new_intrinsic()
             self.gym_env = _SessionEnv(self)
             self.venv = DummyVecEnv([lambda: self.gym_env])
             self.model: _SAC | None = None
         except BaseException:
-            self.env.close()
             torch.set_num_threads(self._threads)
             raise
         self.pretrain_done = 0
@@ -169,7 +171,7 @@ class RLSession:
         self._train_mark = 0.0
         self._seconds = {"simulate": 0.0, "intrinsic": 0.0, "learn": 0.0, "checkpoint": 0.0, "wall": 0.0}
         self._steps_here = 0
-        meta = {"agent": config.agent, "pretrain_steps": config.pretrain_steps, **self.settings.to_dict()}
+        meta = {"agent": self.settings.name, **self.settings.to_dict()}
         store.set_meta("rl", meta)
 
     def __enter__(self) -> RLSession:
@@ -184,21 +186,18 @@ class RLSession:
                     log.exception("could not save the learner's checkpoint on the way out")
             self._write_stats()
         finally:
-            self.env.close()
             torch.set_num_threads(self._threads)
 
     @property
     def phase(self) -> str:
         """``"pretrain"`` while reward-free pre-training steps remain, then ``"budget"`` (recorded)."""
-        return "pretrain" if self.pretrain_done < self.config.pretrain_steps else "budget"
+        return "pretrain" if self.pretrain_done < self.settings.pretrain_steps else "budget"
 
     # --- the learner -----------------------------------------------------------------------------
 
     def _new_intrinsic(self) -> IntrinsicReward:
         """A fresh intrinsic reward of the run's agent, over the learner's channel-first observations."""
-        return make_intrinsic(
-            self.config.agent, (3, *self.settings.image_size), self.capacity, self.settings, self.config.seed
-        )
+        return make_intrinsic((3, *self.settings.image_size), self.capacity, self.settings, self.config.seed)
 
     def _new_model(self) -> _SAC:
         s = self.settings
@@ -209,7 +208,7 @@ class RLSession:
             buffer_size=self.capacity,
             learning_starts=s.learning_starts,
             batch_size=s.batch_size,
-            tau=s.tau,
+            tau=s.polyak_tau,
             gamma=s.gamma,
             train_freq=1,
             gradient_steps=s.gradient_steps,
@@ -312,7 +311,7 @@ class RLSession:
         if self._resuming:
             self._refill(self.buffered)
             self._resuming = False
-        remaining = (self.config.pretrain_steps - self.pretrain_done) + (self.config.steps - self.recorder.steps_done)
+        remaining = (self.settings.pretrain_steps - self.pretrain_done) + (self.config.steps - self.recorder.steps_done)
         if remaining <= 0:
             return
         start = time.perf_counter()
@@ -387,7 +386,7 @@ class RLSession:
             "disturbed": list(result.moved),
         }
         cycle = {
-            "agent": config.agent,
+            "agent": self.settings.name,
             "intrinsic_reward": reward,
             "random_action": random_action,
             "gradient_steps": int(self.model._n_updates),

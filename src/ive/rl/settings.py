@@ -1,15 +1,17 @@
-"""Hyperparameters of the RL baselines, and the check that the optional `rl` extra is installed.
+"""The RL baselines' agent config (every hyperparameter, tunable per run), and the check for the `rl` extra.
 
-Nothing here imports torch: `RLSettings` is recorded into every RL run's store (meta key ``"rl"``)
-and the check runs before anything heavy is loaded.
+Nothing here imports torch: `RLSettings` is the ``rl`` kind of `ive.runs.AgentConfig` (saved in
+config.json and recorded into every RL run's store, meta key ``"rl"``), and the check runs before
+anything heavy is loaded.
 """
 
 from __future__ import annotations
 
 import importlib.util
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
-from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.config import AgentConfig, ConfigError, ExploreConfig, check_count, register_agent_config
 
 RL_EXTRA_HINT = (
     "install the rl extra: pip install -e '.[rl]' (or: pip install torch==2.13.0 'stable-baselines3>=2.3,<3', "
@@ -28,16 +30,25 @@ def require_rl() -> None:
         raise RLExtraMissingError(f"the RL baselines need {' and '.join(missing)}: {RL_EXTRA_HINT}")
 
 
+ALGORITHMS = ("rnd", "re3")
+"""The intrinsic rewards: RND (Burda et al. 2019) and RE3 (Seo et al. 2021)."""
+
+
+@register_agent_config
 @dataclass(frozen=True)
-class RLSettings:
+class RLSettings(AgentConfig):
     """Every knob of the SAC + RND / RE3 baselines (defaults: `for_config`).
 
     Attributes:
+        algorithm: the intrinsic reward, ``rnd`` or ``re3`` (methods ``sac-rnd``, ``sac-re3``).
+        pretrain_steps: reward-free training steps before the recorded budget, on layouts of their own.
+        learning_starts: uniformly random actions before the first gradient step (SB3's warm-up);
+            None: 1/8 of the interactions (pre-training included), clamped to [10, 100].
         image_size: (height, width) of the observation: the top view (128 x 256) downscaled with a box
             filter, aspect ratio kept; channel-first uint8 RGB.
         rotation: whether the action has a fifth component, the rotation of the placed object.
-        learning_starts: uniformly random actions before the first gradient step (SB3's warm-up).
-        batch_size, learning_rate, gamma, tau, net_arch, features_dim: SB3 SAC (CnnPolicy, NatureCNN).
+        batch_size, learning_rate, gamma, net_arch, features_dim: SB3 SAC (CnnPolicy, NatureCNN); polyak_tau:
+            its soft target update coefficient (SB3's `tau`, renamed: `tau` is the loop's retrieval threshold).
         initial_temperature: SAC's entropy temperature alpha at the start; it is then tuned
             automatically (target entropy -dim(action)). 0.1, as RE3's official SAC configuration
             (SB3's default, 1.0, lets the entropy bonus swamp rewards of the size intrinsic rewards have).
@@ -53,13 +64,17 @@ class RLSettings:
             (beta_t = beta_0 (1 - rho)^t).
     """
 
+    kind: ClassVar[str] = "rl"
+
+    algorithm: str = "rnd"
+    pretrain_steps: int = 0
+    learning_starts: int | None = None
     image_size: tuple[int, int] = (48, 96)
     rotation: bool = True
-    learning_starts: int = 50
     batch_size: int = 128
     learning_rate: float = 3e-4
     gamma: float = 0.99
-    tau: float = 0.005
+    polyak_tau: float = 0.005
     initial_temperature: float = 0.1
     gradient_steps: int = 1
     net_arch: tuple[int, ...] = (256, 256)
@@ -76,20 +91,33 @@ class RLSettings:
     re3_rho: float = 1e-5
 
     def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise ConfigError(f"algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}")
+        check_count("pretrain_steps", self.pretrain_steps, 0)
         height, width = self.image_size
         if height < 36 or width < 36:
             raise ConfigError(f"image_size must be at least 36 x 36 for the CNNs, got {self.image_size}")
         for name in ("batch_size", "gradient_steps", "checkpoint_every", "re3_k", "features_dim", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.learning_starts < 0:
-            raise ConfigError(f"learning_starts must be non-negative, got {self.learning_starts}")
+        if self.learning_starts is not None:
+            check_count("learning_starts", self.learning_starts, 0)
+        if not 0 < self.polyak_tau <= 1:
+            raise ConfigError(f"polyak_tau must be in (0, 1], got {self.polyak_tau}")
+
+    @property
+    def name(self) -> str:
+        """The method's name: ``sac-rnd`` or ``sac-re3``."""
+        return f"sac-{self.algorithm}"
 
     @classmethod
     def for_config(cls, config: ExploreConfig) -> RLSettings:
-        """The defaults for a run: `learning_starts` is 1/8 of the interactions, clamped to [10, 100]."""
-        total = config.steps + config.pretrain_steps
-        return cls(learning_starts=min(100, max(10, total // 8)))
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+        """The settings a run uses: its agent's, with an unset `learning_starts` resolved to 1/8 of the
+        interactions (pre-training included), clamped to [10, 100]."""
+        settings = config.agent
+        if not isinstance(settings, RLSettings):
+            raise ConfigError(f"the run's agent is {settings.kind!r}, not an RL baseline")
+        if settings.learning_starts is not None:
+            return settings
+        total = config.steps + settings.pretrain_steps
+        return replace(settings, learning_starts=min(100, max(10, total // 8)))

@@ -1,17 +1,29 @@
-"""Runs: configuration, the SQLite run store, `explore` / `resume`, and a run's metrics and plots."""
+"""Runs: configuration, the SQLite run store, the recorder every method records through, and a run's metrics.
 
-from .config import ConfigError, ExploreConfig
-from .explore import ExploreResult, Progress, RunError, explore, resume
+This package knows nothing of agents, tools or simulators: it records a `ive.world.GroundTruth`
+world and reads back what it recorded. Building and running a method is `ive.methods`' business
+(`ive.methods.explore`, `ive.methods.resume`).
+"""
+
+from .config import AgentConfig, ConfigError, ExploreConfig, WorldConfig, register_agent_config
+from .recorder import CONFIG_FILE, STORE_FILE, OnProgress, Progress, Recorder, episode_seed
 from .store import RunStore, RunStoreError
+from .summary import METRICS_FILE, read_metrics
 
 __all__ = [
+    "CONFIG_FILE",
+    "METRICS_FILE",
+    "STORE_FILE",
+    "AgentConfig",
     "ConfigError",
     "ExploreConfig",
-    "ExploreResult",
+    "OnProgress",
     "Progress",
-    "RunError",
+    "Recorder",
     "RunStore",
     "RunStoreError",
-    "explore",
-    "resume",
+    "WorldConfig",
+    "episode_seed",
+    "read_metrics",
+    "register_agent_config",
 ]

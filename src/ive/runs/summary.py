@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ive.metrics import Interaction, state_entropy, summarize, visited_states
+from ive.metrics import Step, state_entropy, summarize, visited_states
 from ive.runs.config import ExploreConfig
 from ive.runs.store import CycleRecord, EpisodeRecord, RunStore, StepRecord
 from ive.scene.graph import SceneGraph
@@ -22,7 +22,7 @@ METRICS_FILE = "metrics.json"
 """The run's metrics, in its run directory (`write_metrics`, `read_metrics`)."""
 
 
-def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Interaction]:
+def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Step]:
     """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
     starts = {e.episode: SceneGraph.parse(e.eval_graph) for e in episodes}
     interactions = []
@@ -30,12 +30,12 @@ def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecor
     for step in steps:
         after = SceneGraph.parse(step.eval_graph)
         before = previous[1] if previous is not None and previous[0] == step.episode else starts[step.episode]
-        interactions.append(Interaction(before, step.action_key, after, step.episode))
+        interactions.append(Step(before, step.action_key, after, step.episode))
         previous = (step.episode, after)
     return interactions
 
 
-def entropy_curve(interactions: list[Interaction]) -> list[float]:
+def entropy_curve(interactions: list[Step]) -> list[float]:
     """State entropy of the visits so far, after each interaction (nats)."""
     curve = []
     for i in range(1, len(interactions) + 1):
@@ -44,8 +44,9 @@ def entropy_curve(interactions: list[Interaction]) -> list[float]:
 
 
 def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
-    """The metrics of the run in `store` (see `metrics_of`)."""
-    return metrics_of(config, list(store.steps()), list(store.cycles()), list(store.episodes()), store.call_totals())
+    """The metrics of the run in `store` (see `metrics_of`); its method name is the one the store records."""
+    steps, cycles, episodes = list(store.steps()), list(store.cycles()), list(store.episodes())
+    return metrics_of(config, steps, cycles, episodes, store.call_totals(), method=store.get_meta("method", ""))
 
 
 def metrics_of(
@@ -54,9 +55,11 @@ def metrics_of(
     cycles: Sequence[CycleRecord],
     episodes: Sequence[EpisodeRecord],
     call_totals: Mapping[str, Any],
+    method: str = "",
 ) -> dict[str, Any]:
     """The metrics of a run from its records (for a caller that has read them already): Appendix A on the
-    evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals."""
+    evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals.
+    `method` is the run's method name (`ive.methods.method_name`), as its store's meta records it."""
     interactions = interactions_of(steps, episodes)
     if not interactions:
         raise ValueError("the run has no interactions yet: nothing to summarise")
@@ -77,10 +80,10 @@ def metrics_of(
     wall = sum(s.seconds for s in steps)
     agent_graphs = {s.agent_graph for s in steps if s.agent_graph}
     return {
-        "method": config.method,
+        "method": method,
         "offline": config.offline,
-        "model": config.model,
-        "preset": config.preset,
+        "model": config.agent.model_label,
+        "preset": config.world.preset,
         "seed": config.seed,
         **summary,
         "new_unique_per_interaction": new / len(interactions),

@@ -39,29 +39,12 @@ from typing import Literal
 from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.scene.graph import TO_THE_LEFT_OF as LEFT_OF
 from ive.scene.graph import TO_THE_RIGHT_OF as RIGHT_OF
+from ive.world import ObjectPose
 
 FINE_RELATIONS = RelationVocabulary(
     names=(STACKED_ON, NEAR, IN_FRONT_OF, BEHIND, LEFT_OF, RIGHT_OF), symmetric=frozenset({NEAR})
 )
 """The fine level's vocabulary: Stacked On, Near and the four directions of the paper's action tools."""
-
-
-@dataclass(frozen=True)
-class ObjectPose:
-    """Ground truth for one object: centre position (m), orientation quaternion (x, y, z, w), extent.
-
-    `extent_min` and `extent_max` are the corners of its axis-aligned bounding box in the world frame,
-    computed from the object's geometry (no collision margin).
-    """
-
-    position: tuple[float, float, float]
-    orientation: tuple[float, float, float, float]
-    extent_min: tuple[float, float, float]
-    extent_max: tuple[float, float, float]
-
-    @property
-    def extent(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-        return (self.extent_min, self.extent_max)
 
 
 @dataclass(frozen=True)
@@ -79,6 +62,10 @@ CONTACT_TOLERANCE = 0.005
 """Surfaces closer than this (m) count as touching in the ground-truth contacts."""
 
 
+ORACLE_LEVELS = ("coarse", "fine")
+"""The oracle's relation sets: ``coarse`` (Stacked On, Near) and ``fine`` (Stacked On and directions)."""
+
+
 @dataclass(frozen=True)
 class OracleConfig:
     """Thresholds of the evaluation oracle (metres); see the module docstring for their meaning."""
@@ -89,7 +76,7 @@ class OracleConfig:
     stack_min_lift: float = 0.005
 
     def __post_init__(self) -> None:
-        if self.level not in ("coarse", "fine"):
+        if self.level not in ORACLE_LEVELS:
             raise ValueError(f"oracle level must be 'coarse' or 'fine', got {self.level!r}")
 
 

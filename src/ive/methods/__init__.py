@@ -1,0 +1,59 @@
+"""The composition root: the one place that turns a config (or objects a user passes) into a running method.
+
+- `explore(config, out, *, robot=None, tools=None, models=None)` and `resume(out)`: a recorded run.
+- `Method`, `register_method`, `methods()`: the methods ive can run, by name (the CLI, `ive compare`
+  and a run's config all read this registry); `parse_method("rule+no-memory@gpt-4o")` is the agent
+  config a name means and `method_name(agent)` the name a config goes by; `config_for(method, ...)`
+  builds an `ive.runs.ExploreConfig` from a name and flat knobs.
+- `WorldKind`, `register_world`: the worlds a config can name (`tabletop` is ive's simulator).
+- `LoopAgent` (the IVE loop and its ablations) and `ive.rl.RLSettings` (SAC + RND / RE3): the built-in
+  agent configs.
+
+Layers below (`runs`, `rl`, `agent`, `sim`, `tools`, ...) never import this package; `compare`,
+`report` and the CLI sit above it.
+"""
+
+from . import builtin as _builtin  # noqa: F401  (registers the paper's methods)
+from .loop import LoopAgent, LoopSession, build_loop
+from .registry import (
+    Method,
+    MethodError,
+    RunContext,
+    Session,
+    config_for,
+    get_method,
+    method_for,
+    method_name,
+    methods,
+    parse_method,
+    register_method,
+)
+from .run import ExploreResult, RunError, check_config, explore, resume
+from .worlds import WorldKind, check_world, make_world, register_world, world_kinds
+
+__all__ = [
+    "ExploreResult",
+    "LoopAgent",
+    "LoopSession",
+    "Method",
+    "MethodError",
+    "RunContext",
+    "RunError",
+    "Session",
+    "WorldKind",
+    "build_loop",
+    "check_config",
+    "check_world",
+    "config_for",
+    "explore",
+    "get_method",
+    "make_world",
+    "method_for",
+    "method_name",
+    "methods",
+    "parse_method",
+    "register_method",
+    "register_world",
+    "resume",
+    "world_kinds",
+]

@@ -1,0 +1,221 @@
+"""The methods ive can run, by name: one registry the CLI, `ive compare` and a run's config all read.
+
+A `Method` is a name (``ive``, ``random``, ``no-memory``, ``sac-rnd``, ...), the agent config it
+runs (an `ive.runs.AgentConfig` whose non-default fields are what make the method) and the factory
+of the session that runs it. Names combine with ``+`` when they configure the same kind of agent
+(``rule+no-memory``), and a model backend follows ``@`` (``ive@gpt-4o``). `method_name` is the
+inverse: the name a config's agent goes by, read from the same registry, so the names a comparison
+prints and the configs it runs cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+from ive.runs.config import AgentConfig, ConfigError, ExploreConfig, WorldConfig
+
+if TYPE_CHECKING:
+    from ive.models.base import ChatModel
+    from ive.runs.recorder import OnProgress, Recorder
+    from ive.runs.store import RunStore
+    from ive.tools import ToolBox
+    from ive.world import GroundTruth
+
+
+class MethodError(ConfigError):
+    """A method name that names no registered method, or names that do not combine."""
+
+
+# --- sessions -------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunContext:
+    """What a session is given: the run's config, directory, store and recorder, its world, and the
+    objects the caller passed to `explore` instead of having them built from the config."""
+
+    config: ExploreConfig
+    out: Path
+    store: RunStore
+    world: GroundTruth
+    recorder: Recorder
+    tools: ToolBox | None = None
+    models: ChatModel | Mapping[str, ChatModel] | None = None
+
+
+class Session(Protocol):
+    """One process's share of a run of a method, used as a context manager.
+
+    - ``restore()``: on resume, rebuild what the agent knew from the store, and put the world back.
+    - ``run(on_progress)``: explore until the run's budget is spent, recording every interaction
+      through the context's recorder; raise `ive.methods.RunError` when the run cannot go on.
+    - leaving the ``with`` block releases what the session holds and saves what it must on an
+      exception (a learner's checkpoint, say); the world is the caller's to close.
+    """
+
+    def __enter__(self) -> Session: ...
+
+    def __exit__(self, kind: object, error: object, traceback: object) -> None: ...
+
+    def restore(self) -> None: ...
+
+    def run(self, on_progress: OnProgress | None = None) -> None: ...
+
+
+SessionFactory = Callable[[RunContext], Session]
+
+
+# --- methods -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method: its name, the agent config it runs, and the factory of the session that runs it.
+
+    Attributes:
+        name: what the CLI (`--agent`), `ive compare --methods` and tables call it.
+        agent: the agent config it runs; its fields that differ from its type's defaults are the
+            method's overrides (so the type must have a default for every field).
+        session: builds the session that runs an agent of this config type.
+        description: one line for `--help` and the README's table.
+        needs: importable modules the method needs (an extra), checked before a run starts.
+        install: the command that installs them.
+        combines: whether the name joins others with ``+`` (an ablation does; the random tool
+            selector, whose explorer ignores memory and verifier, does not).
+    """
+
+    name: str
+    agent: AgentConfig
+    session: SessionFactory
+    description: str = ""
+    needs: tuple[str, ...] = ()
+    install: str = ""
+    combines: bool = True
+    overrides: Mapping[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        if not self.name or any(c in self.name for c in "+@, "):
+            raise ValueError(f"a method name is a word without '+', '@', ',' or spaces; got {self.name!r}")
+        default = type(self.agent)()
+        changed = {f.name: getattr(self.agent, f.name) for f in fields(self.agent) if f.init}
+        overrides = {k: v for k, v in changed.items() if getattr(default, k) != v}
+        object.__setattr__(self, "overrides", overrides)
+
+    def missing(self) -> list[str]:
+        """The modules of `needs` that are not installed."""
+        return [name for name in self.needs if importlib.util.find_spec(name) is None]
+
+    def check_installed(self) -> None:
+        """ConfigError naming what to install when a module of `needs` is missing."""
+        missing = self.missing()
+        if missing:
+            raise ConfigError(f"{self.name} needs {' and '.join(missing)}: {self.install or 'install them'}")
+
+
+_METHODS: dict[str, Method] = {}
+
+
+def register_method(method: Method) -> Method:
+    """Make `method` known by its name (to the CLI, `ive compare` and `method_name`); a name registers once."""
+    if method.name in _METHODS:
+        raise ValueError(f"a method named {method.name!r} is registered already")
+    _METHODS[method.name] = method
+    return method
+
+
+def methods() -> dict[str, Method]:
+    """Every registered method, by name, in registration order."""
+    return dict(_METHODS)
+
+
+def get_method(name: str) -> Method:
+    try:
+        return _METHODS[name]
+    except KeyError:
+        raise MethodError(f"unknown method {name!r}; expected one of {', '.join(_METHODS)}") from None
+
+
+def parse_method(text: str) -> AgentConfig:
+    """The agent config a method name means: ``ive``, ``no-memory+no-verifier``, ``rule@replay:DIR``.
+
+    Names joined by ``+`` must configure the same kind of agent and not set one field two ways; what
+    follows ``@`` is a model backend spec for an agent that takes one (`model` field).
+    """
+    name, at, model = text.strip().partition("@")
+    parts = [p.strip() for p in name.split("+")]
+    chosen = [get_method(part) for part in parts]
+    if len(chosen) > 1:
+        for method in chosen:
+            if not method.combines:
+                raise MethodError(f"{method.name!r} combines with no other method; got {text!r}")
+    kinds = {type(m.agent) for m in chosen}
+    if len(kinds) > 1:
+        raise MethodError(f"{' and '.join(parts)} run different kinds of agent and do not combine; got {text!r}")
+    merged: dict[str, Any] = {}
+    for method in chosen:
+        for key, value in method.overrides.items():
+            if key in merged and merged[key] != value:
+                raise MethodError(f"{text!r}: the methods set {key} two ways ({merged[key]!r} and {value!r})")
+            merged[key] = value
+    agent = type(chosen[0].agent)(**merged)
+    if at:
+        model = model.strip()
+        if not model:
+            raise MethodError(f"{text!r} names no model after '@' (e.g. ive@gpt-4o)")
+        if "model" not in {f.name for f in fields(agent)}:
+            raise MethodError(f"{name!r} uses no model; only the IVE loop and its ablations take '@MODEL'")
+        agent = agent.replace(model=model)
+    return agent
+
+
+def method_name(agent: AgentConfig) -> str:
+    """The name `agent` goes by: the registered methods of its kind whose overrides it has, joined by
+    ``+`` (the kind's base method when it has none), then ``@`` and its model backend, if any."""
+    same_kind = [m for m in _METHODS.values() if type(m.agent) is type(agent)]
+    if not same_kind:
+        raise MethodError(f"no registered method runs an agent of kind {agent.kind!r}")
+    matching = [m.name for m in same_kind if m.overrides and _has(agent, m.overrides)]
+    if not matching:
+        bases = [m.name for m in same_kind if not m.overrides]
+        matching = bases[:1] or [same_kind[0].name]
+    label = agent.model_label
+    return "+".join(matching) + (f"@{label}" if label else "")
+
+
+def method_for(agent: AgentConfig) -> Method:
+    """The registered method that runs agents of `agent`'s kind (its session factory and needs)."""
+    for method in _METHODS.values():
+        if type(method.agent) is type(agent):
+            return method
+    raise MethodError(f"no registered method runs an agent of kind {agent.kind!r}")
+
+
+def _has(agent: AgentConfig, overrides: Mapping[str, Any]) -> bool:
+    return all(getattr(agent, key, object()) == value for key, value in overrides.items())
+
+
+# --- configs from names -------------------------------------------------------------------------------
+
+_RUN_FIELDS = ("seed", "steps", "episode_length", "save_frames")
+_WORLD_FIELDS = tuple(f.name for f in fields(WorldConfig))
+
+
+def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
+    """The `ExploreConfig` of `method` with `options`: the run's (``seed``, ``steps``, ``episode_length``,
+    ``save_frames``), the world's (``preset``, ``n_objects``, ``oracle``, ``kind``) and the agent's own
+    knobs (``tau``, ``max_skills``, ``pretrain_steps``, ...). A knob the method's agent does not have is
+    a ConfigError, not silently dropped.
+
+    >>> config_for("no-memory", steps=50, preset="vima4").agent.use_memory
+    False
+    """
+    run = {k: options.pop(k) for k in _RUN_FIELDS if k in options}
+    world = WorldConfig(**{k: options.pop(k) for k in _WORLD_FIELDS if k in options})
+    agent = parse_method(method)
+    if options:
+        agent = agent.replace(**options)
+    return ExploreConfig(agent=agent, world=world, **run)

@@ -1,0 +1,128 @@
+"""`explore` and `resume`: turn a config (and any objects the caller passes) into a recorded run.
+
+`explore(config, out)` starts a run directory; `resume(out)` continues one that was interrupted
+(Ctrl-C or kill -9) from its last complete interaction. Both build the world (`worlds.make_world`,
+unless the caller passes `robot=`), a `Recorder`, and the session of the config's method
+(`registry.method_for`), run it and write the metrics. What a session does is its method's
+business; this module only wires.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ive import __version__
+from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.recorder import CONFIG_FILE, STORE_FILE, OnProgress, Recorder
+from ive.runs.store import RunStore
+from ive.runs.summary import write_metrics
+
+from .registry import RunContext, method_for, method_name
+from .worlds import check_world, make_world
+
+if TYPE_CHECKING:
+    from ive.models.base import ChatModel
+    from ive.tools import ToolBox
+    from ive.world import GroundTruth
+
+
+class RunError(RuntimeError):
+    """A run that cannot go on (e.g. the agent never produced anything executable)."""
+
+
+@dataclass(frozen=True)
+class ExploreResult:
+    """A finished run: its directory, its metrics (as in metrics.json) and the plots written."""
+
+    out: Path
+    metrics: dict[str, Any]
+    plots: tuple[Path, ...] = field(default=())
+
+
+def check_config(config: ExploreConfig) -> None:
+    """Everything about `config` that can be checked before a run directory is made: its world, its
+    method (registered, extras installed); ConfigError saying what is wrong."""
+    check_world(config.world)
+    method = method_for(config.agent)
+    method.check_installed()
+    check = getattr(config.agent, "check", None)
+    if callable(check):
+        check()
+
+
+def explore(
+    config: ExploreConfig,
+    out: Path,
+    on_progress: OnProgress | None = None,
+    *,
+    robot: GroundTruth | None = None,
+    tools: ToolBox | None = None,
+    models: ChatModel | Mapping[str, ChatModel] | None = None,
+) -> ExploreResult:
+    """Run `config` into the new run directory `out` and write its metrics and plots.
+
+    `robot` is a world to explore instead of the one `config.world` names (your own simulator or
+    robot, implementing `ive.world.GroundTruth`; it stays open, you close it); `tools` a tool box
+    instead of the config's; `models` a chat model (or one per module: ``{"explorer": m, ...}``)
+    instead of the backends the config names.
+    """
+    out = Path(out)
+    if (out / STORE_FILE).exists():
+        raise ConfigError(f"{out} already holds a run: continue it with `ive explore --resume {out}`")
+    if robot is None:
+        check_config(config)
+    else:
+        method_for(config.agent).check_installed()
+    out.mkdir(parents=True, exist_ok=True)
+    config.save(out / CONFIG_FILE)
+    with RunStore.create(out / STORE_FILE) as store:
+        store.set_meta("config", config.to_dict())
+        store.set_meta("method", method_name(config.agent))
+        store.set_meta("started", datetime.now(UTC).isoformat(timespec="seconds"))
+        store.set_meta("version", __version__)
+        return _run(config, out, store, on_progress, False, robot, tools, models)
+
+
+def resume(
+    out: Path,
+    on_progress: OnProgress | None = None,
+    *,
+    robot: GroundTruth | None = None,
+    tools: ToolBox | None = None,
+    models: ChatModel | Mapping[str, ChatModel] | None = None,
+) -> ExploreResult:
+    """Continue the interrupted run in `out` from its last complete interaction (pass the same `robot`,
+    `tools` and `models` the run was started with, if it was given any)."""
+    out = Path(out)
+    config = ExploreConfig.load(out / CONFIG_FILE)
+    with RunStore.open(out / STORE_FILE) as store:
+        return _run(config, out, store, on_progress, True, robot, tools, models)
+
+
+def _run(
+    config: ExploreConfig,
+    out: Path,
+    store: RunStore,
+    on_progress: OnProgress | None,
+    resuming: bool,
+    robot: GroundTruth | None,
+    tools: ToolBox | None,
+    models: ChatModel | Mapping[str, ChatModel] | None,
+) -> ExploreResult:
+    world = robot if robot is not None else make_world(config.world, config.seed)
+    try:
+        recorder = Recorder(config, out, store, world)
+        context = RunContext(config, out, store, world, recorder, tools, models)
+        with method_for(config.agent).session(context) as session:
+            if resuming:
+                session.restore()
+            session.run(on_progress)
+    finally:
+        if robot is None:
+            world.close()
+    metrics, plots = write_metrics(out, config, store)
+    return ExploreResult(out, metrics, tuple(plots))

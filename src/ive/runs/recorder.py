@@ -1,0 +1,173 @@
+"""Recording a run: episodes, interactions, frames and progress, written the same way for every method.
+
+`Recorder` writes what happens in a world (`ive.world.GroundTruth`) into the run directory: the
+evaluation graph and ground-truth poses after each interaction, both camera views as PNG, and the
+progress a bar shows. Every kind of session (the IVE loop, the RL agents, a person at the browser)
+records through it, so the metrics compare like with like. The episode schedule (`episode_seed`)
+and how a resumed run puts its world back (`put_world_back`) live here too, for the same reason.
+
+This module knows nothing of agents, tools or simulators: only the `GroundTruth` protocol.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from ive.runs.config import ExploreConfig
+from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, PoseRecord, RunStore, StepRecord
+from ive.scene.graph import SceneGraph
+from ive.world import GroundTruth, Observation, PickPlaceResult, Workspace
+
+CONFIG_FILE = "config.json"
+STORE_FILE = "run.sqlite"
+FRAMES_DIR = "frames"
+
+
+@dataclass(frozen=True)
+class Progress:
+    """Where a run stands, for progress bars: interactions done, unique evaluation graphs, failures."""
+
+    step: int
+    total: int
+    unique_graphs: int
+    failures: int
+
+
+OnProgress = Callable[[Progress], None]
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The layout seed of an episode: a pure function of the run seed and the episode index."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+def pick_place_key(pick_xy: Sequence[float], place_xy: Sequence[float], workspace: Workspace) -> str:
+    """The discrete action the metrics count: pick cell > place cell (``"out"`` off the grid)."""
+    pick = workspace.cell_at(*pick_xy) or "out"
+    place = workspace.cell_at(*place_xy) or "out"
+    return f"{pick}>{place}"
+
+
+def poses_of(world: GroundTruth) -> dict[str, PoseRecord]:
+    """Ground-truth poses of every object, as the store records them."""
+    poses = {}
+    for name, pose in world.object_poses().items():
+        extent = tuple(float(hi - lo) for lo, hi in zip(pose.extent_min, pose.extent_max, strict=True))
+        poses[name] = PoseRecord(tuple(map(float, pose.position)), tuple(map(float, pose.orientation)), extent)
+    return poses
+
+
+def set_poses(world: GroundTruth, poses: Mapping[str, PoseRecord]) -> None:
+    """Put the objects at poses the store recorded (`GroundTruth.restore_poses`: at rest, nothing simulated)."""
+    world.restore_poses({name: (p.position, p.orientation) for name, p in poses.items()})
+
+
+def put_world_back(world: GroundTruth, seed: int, episode: int, poses: Mapping[str, PoseRecord]) -> None:
+    """After a resume, mid-episode: the episode's layout (`episode_seed(seed, episode)`), then `poses`."""
+    world.reset(episode_seed(seed, episode))
+    set_poses(world, poses)
+
+
+def robot_record(result: PickPlaceResult | None) -> dict[str, Any]:
+    """What the robot reported of a pick-place, as JSON: the object picked, where it came to rest, and
+    what left the workspace or toppled (None, None, [], [] when nothing was executed)."""
+    return {
+        "picked": result.picked if result is not None else None,
+        "rest_position": list(result.rest_position) if result is not None and result.rest_position else None,
+        "left_workspace": list(result.left_workspace) if result is not None else [],
+        "toppled": list(result.toppled) if result is not None else [],
+    }
+
+
+class Recorder:
+    """Writes what happens in the world into the run directory: episodes, interactions, frames, progress.
+
+    Shared by every kind of session, so all methods record the same things the same way. Counts
+    what the store already holds when it starts, so a resumed run's progress goes on from there.
+    """
+
+    def __init__(self, config: ExploreConfig, out: Path, store: RunStore, world: GroundTruth) -> None:
+        self.config = config
+        self.out = out
+        self.store = store
+        self.world = world
+        self.frames = out / FRAMES_DIR
+        if config.save_frames:
+            self.frames.mkdir(exist_ok=True)
+        self.seen: set[str] = set()
+        self.failures = 0
+        self.steps_done = 0
+        self._clock = time.perf_counter()
+        for episode in store.episodes():
+            self.seen.add(episode.eval_graph)
+        for step in store.steps():
+            self.seen.add(step.eval_graph)
+            self.failures += not step.succeeded
+            self.steps_done += 1
+
+    def eval_graph(self) -> SceneGraph:
+        return self.world.evaluation_graph()
+
+    def begin_episode(self, episode: int, seed: int, first_step: int, agent_graph: SceneGraph | None) -> None:
+        """Record the start of an episode: its layout seed, the scene and (if the agent has one) its graph."""
+        evaluation = self.eval_graph().to_text()
+        self.seen.add(evaluation)
+        agent = agent_graph.to_text() if agent_graph is not None else ""
+        self.store.begin_episode(EpisodeRecord(episode, seed, first_step, agent, evaluation, poses_of(self.world)))
+        self._save_frames(self.world.observe(), f"episode{episode:03d}_start")
+        self._clock = time.perf_counter()
+
+    def record(
+        self,
+        step: int,
+        cycle: int,
+        skill: str,
+        outcome: dict[str, Any],
+        succeeded: bool,
+        action: str,
+        observation: Observation,
+        agent_before: SceneGraph | None = None,
+        agent_after: SceneGraph | None = None,
+        new_cycle: dict[str, Any] | None = None,
+        calls: Sequence[CallRecord] = (),
+    ) -> None:
+        """Record one interaction (and the cycle that planned it, when it is the cycle's first)."""
+        evaluation = self.eval_graph().to_text()
+        now = time.perf_counter()
+        record = StepRecord(
+            step=step,
+            episode=step // self.config.episode_length,
+            cycle=cycle,
+            skill=skill,
+            succeeded=succeeded,
+            outcome=outcome,
+            agent_before=agent_before.to_text() if agent_before is not None else "",
+            agent_graph=agent_after.to_text() if agent_after is not None else "",
+            eval_graph=evaluation,
+            poses=poses_of(self.world),
+            action_key=action,
+            seconds=now - self._clock,
+        )
+        self._clock = now
+        self._save_frames(observation, f"step{step:05d}")
+        cycle_record = CycleRecord(cycle, step, new_cycle) if new_cycle is not None else None
+        self.store.record_interaction(record, cycle_record, calls)
+        self.seen.add(evaluation)
+        self.failures += not succeeded
+        self.steps_done = step + 1
+
+    def progress(self) -> Progress:
+        return Progress(self.steps_done, self.config.steps, len(self.seen), self.failures)
+
+    def _save_frames(self, observation: Observation, stem: str) -> None:
+        if not self.config.save_frames:
+            return
+        for name, view in observation.views.items():
+            Image.fromarray(view.rgb).save(self.frames / f"{stem}_{name}.png")
