@@ -421,3 +421,18 @@ def test_starting_the_simulator_prints_no_pybullet_banner():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "pybullet build time" not in done.stderr + done.stdout
+
+
+def test_a_hand_moves_any_object_even_one_under_another():
+    with TabletopEnv(preset="vima5", seed=0) as env:
+        poses = env.object_poses()
+        block, star = poses["yellow block"].position, poses["green star"].position
+        assert env.pick_place(star[:2], block[:2]).picked == "green star"  # the star now lies on the block
+        assert env.evaluation_graph().relation_between("green star", "yellow block").relation == STACKED_ON
+        assert env.pick_place(block[:2], (0.6, -0.3)).picked == "green star"  # the cup takes the one on top
+        result = env.hand_place("yellow block", (0.6, 0.35), rotation=0.5)
+        assert result.picked == "yellow block" and result.place_xy == (0.6, 0.35)
+        moved = env.object_poses()["yellow block"].position
+        assert math.dist(moved[:2], (0.6, 0.35)) < 0.01
+        with pytest.raises(SceneError, match="no object"):
+            env.hand_place("purple cat", (0.5, 0.0))

@@ -272,6 +272,28 @@ class TabletopEnv:
         _Primitive(self, index).run(place, rotation)
         return self._report(index, pick, place, before)
 
+    def hand_place(self, name: str, place_xy: tuple[float, float], rotation: float = 0.0) -> PickPlaceResult:
+        """Move object `name` by hand, no robot: lift it (what rests on it rides along or slides off),
+        carry it over `place_xy` turned by `rotation` rad, lower it until it touches, let go, settle.
+
+        Unlike `pick_place`, any object can be taken, covered or not (a person's "moved by hand"
+        baseline of the paper). Not part of the `Robot` protocol: a real robot cannot do it.
+
+        Raises:
+            SceneError: for an unknown object; PickPlaceError: for a point that is not finite or out of reach.
+        """
+        if name not in self.object_ids:
+            raise SceneError(f"no object {name!r}; the scene has {list(self.objects)}")
+        place = self._checked_point("place", place_xy)
+        if not math.isfinite(rotation):
+            raise PickPlaceError(f"rotation must be a finite angle in radians, got {rotation!r}")
+        index = self.object_ids[name]
+        position = p.getBasePositionAndOrientation(self._objects[index].body, physicsClientId=self._client)[0]
+        self._observation = None
+        before = self._raw_poses()
+        _Primitive(self, index).run(place, rotation)
+        return self._report(index, (float(position[0]), float(position[1])), place, before)
+
     # --- ground truth (evaluation only) -----------------------------------------------------
 
     def object_poses(self) -> dict[str, ObjectPose]:
