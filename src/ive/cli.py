@@ -44,6 +44,9 @@ def explore(
     preset: Annotated[str | None, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
     seed: Annotated[int, typer.Option(help="Seeds scene layouts, the agent and the tools.")] = 0,
+    world: Annotated[
+        str, typer.Option(help="The world: 'tabletop' (ive's simulator) or a registered world kind.")
+    ] = "tabletop",
     agent: Annotated[
         str,
         typer.Option(
@@ -127,6 +130,7 @@ def explore(
                     raise ConfigError(f"{flag} does not apply to the method {agent!r}")
             config = config_for(
                 agent,
+                kind=world,
                 preset=None if preset in (None, "none") else preset,
                 n_objects=n_objects,
                 oracle=oracle,

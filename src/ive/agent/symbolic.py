@@ -29,7 +29,7 @@ from ive.perception.relations import NEAR_GAP, relations_from
 from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.scene.stacks import above, below, is_topmost, stack_height, top_of_stack
-from ive.tools import DEFAULT_TOOLS, DIRECTIONS, AtPoint, Beside, InPlace, OnTop, Skill, SkillOutcome, ToolBox
+from ive.tools import DEFAULT_TOOLS, DIRECTIONS, AtPoint, Beside, InPlace, Offset, OnTop, Skill, SkillOutcome, ToolBox
 from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
 
 MAX_STACK_HEIGHT = 3
@@ -80,7 +80,8 @@ class SkillEffectModel:
     Rules, read from each skill's `effect` in the tool box: the moved object leaves all its relations;
     `OnTop` puts it on the top of the target's stack; `Beside` puts it `RELATION_OFFSET` beside the
     target, and it is Near whatever ends within `NEAR_GAP` of it; `AtPoint` (a grid cell) puts it
-    there; `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict.
+    there and `Offset` that far from where it was, on the table; `Cleared` (arrange) puts it alone;
+    `InPlace` (a turn) changes nothing it can predict.
     Corrections: a (graph, skill) pair seen before predicts the graph it most often led to; whether
     a direction skill leaves the pair Near is the majority of what was observed for that pair.
     Success is the Laplace-smoothed rate of the same skill kind on the same target.
@@ -138,6 +139,9 @@ class SkillEffectModel:
         """Where the moved object's footprint will be centred, or None where that is not known ahead."""
         if isinstance(effect, AtPoint):
             return effect.xy
+        if isinstance(effect, Offset) and moved in state.centres:
+            x, y = state.centres[moved]
+            return (x + effect.dx, y + effect.dy)
         if isinstance(effect, OnTop) and effect.target in state.centres:
             return state.centres[effect.target]
         if isinstance(effect, Beside) and effect.target in state.centres:

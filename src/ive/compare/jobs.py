@@ -52,7 +52,7 @@ def method_agent(method: str) -> AgentConfig:
         agent = parse_method(method)
         check = getattr(agent, "check", None)
         if callable(check):
-            check()
+            check(frozenset())
         return agent
     except ConfigError as error:
         raise CompareError(f"{method}: {error}" if method not in str(error) else str(error)) from None

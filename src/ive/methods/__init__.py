@@ -11,10 +11,16 @@
 
 Layers below (`runs`, `rl`, `agent`, `sim`, `tools`, ...) never import this package; `compare`,
 `report` and the CLI sit above it.
+
+Plugins: importing this package also imports the modules named by installed packages' ``ive.plugins``
+entry points and by the ``IVE_PLUGINS`` environment variable (comma-separated module names), so the
+tools, backends, worlds and methods they register are known to `ive explore`, `ive compare` and to
+`resume` of their runs (`plugins.load_plugins`).
 """
 
 from . import builtin as _builtin  # noqa: F401  (registers the paper's methods)
-from .loop import LoopAgent, LoopSession, build_loop
+from .loop import ExplorerFactory, LoopAgent, LoopSession, build_loop
+from .plugins import load_plugins
 from .registry import (
     Method,
     MethodError,
@@ -31,8 +37,11 @@ from .registry import (
 from .run import ExploreResult, RunError, check_config, explore, resume
 from .worlds import WorldKind, check_world, make_world, register_world, world_kinds
 
+load_plugins()
+
 __all__ = [
     "ExploreResult",
+    "ExplorerFactory",
     "LoopAgent",
     "LoopSession",
     "Method",
@@ -47,6 +56,7 @@ __all__ = [
     "config_for",
     "explore",
     "get_method",
+    "load_plugins",
     "make_world",
     "method_for",
     "method_name",

@@ -13,7 +13,7 @@ reseeded from `(seed, step)`) keep a resumed run reproducible.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -27,7 +27,7 @@ from ive.agent.symbolic import (
     SymbolicVerifier,
     ToolFeasibility,
 )
-from ive.agent.types import ModelCall
+from ive.agent.types import Explorer, ModelCall
 from ive.models.accounting import ModelCallRecord
 from ive.models.base import ChatModel
 from ive.runs.config import AgentConfig, ConfigError, check_count, check_number, register_agent_config
@@ -50,6 +50,9 @@ SYMBOLIC_REPLANS = 10
 MAX_EMPTY_CYCLES = 5
 """Consecutive cycles that execute nothing (every plan unusable) before the run stops with an error."""
 MODEL_CACHE_FILE = "model_cache.sqlite"
+
+ExplorerFactory = Callable[[Sequence[str], ToolBox, int], Explorer]
+"""Builds an Explorer of a method's own from the scene's objects, the run's tool box and its seed."""
 
 
 @register_agent_config
@@ -104,13 +107,13 @@ class LoopAgent(AgentConfig):
             check_count("max_replans", self.max_replans, 0, 100)
         check_number("tau", self.tau, positive=True)
 
-    def check(self) -> None:
-        """What is checked before a run starts and not at construction: the tools exist, the model
-        spec reads (`ive.models.parse_spec`)."""
+    def check(self, given: frozenset[str] = frozenset()) -> None:
+        """What is checked before a run starts and not at construction: the tools exist (unless a tool
+        box is ``given``), the model spec reads (`ive.models.parse_spec`; unless ``models`` are given)."""
         unknown = [t for t in self.tools if t not in known_tools()]
-        if unknown:
+        if unknown and "tools" not in given:
             raise ConfigError(f"unknown tools {', '.join(unknown)}; known: {', '.join(known_tools())}")
-        if self.model is not None:
+        if self.model is not None and "models" not in given:
             from ive.models.specs import ModelSpecError, parse_spec
 
             try:
@@ -145,20 +148,22 @@ def build_loop(
     out: Path | None = None,
     tools: ToolBox | None = None,
     models: ChatModel | Mapping[str, ChatModel] | None = None,
+    explorer: ExplorerFactory | None = None,
 ) -> ExplorationLoop:
     """The loop `agent` describes, over `world`: which describer, explorer and verifier, and their knobs.
 
     `tools` replaces the tool box the config names; `models` the backend it names (one chat model for
-    every module, or one per module by name: ``describer``, ``explorer``, ``verifier``).
+    every module, or one per module by name: ``describer``, ``explorer``, ``verifier``); `explorer`
+    builds an Explorer of your own (``explorer(objects, tool_box, seed)``) in place of the config's.
     """
     objects = world.objects
     box = tools if tools is not None else tool_box(agent.tools, world.workspace)
     actions = ActionTools(world, world.workspace, seed=seed, tools=box)
     describer = PerceptionDescriber(objects, world.workspace)
     if agent.explorer == "random":
-        explorer = RandomExplorer(objects, box, seed=seed)
+        selector = RandomExplorer(objects, box, seed=seed)
         loop_config = LoopConfig(max_skills=1, history=agent.history, use_memory=False, use_verifier=False)
-        return ExplorationLoop(world, describer, explorer, None, actions, memory, loop_config, None, seed=seed)
+        return ExplorationLoop(world, describer, selector, None, actions, memory, loop_config, None, seed=seed)
     chosen = _models_of(agent, models, out)
     name = agent.explorer if agent.explorer != "auto" else ("vlm" if "explorer" in chosen else "symbolic")
     if name == "vlm" and "explorer" not in chosen:
@@ -179,12 +184,14 @@ def build_loop(
     if verifier is None:
         feasible = ToolFeasibility(actions.plan, world.workspace)
         verifier = SymbolicVerifier(effects, workspace=world.workspace, feasible=feasible)
-    if name == "rule":
-        explorer = RuleExplorer(objects, seed=seed, tools=box)
+    if explorer is not None:
+        chosen_explorer = explorer(objects, box, seed)
+    elif name == "rule":
+        chosen_explorer = RuleExplorer(objects, seed=seed, tools=box)
     elif name == "vlm":
-        explorer = vlm_explorer
+        chosen_explorer = vlm_explorer
     else:
-        explorer = SymbolicExplorer(
+        chosen_explorer = SymbolicExplorer(
             objects,
             effects,
             memory if agent.use_memory else None,
@@ -194,7 +201,7 @@ def build_loop(
             seed=seed,
             workspace=world.workspace,
         )
-    return ExplorationLoop(world, describer, explorer, verifier, actions, memory, loop_config, effects, seed=seed)
+    return ExplorationLoop(world, describer, chosen_explorer, verifier, actions, memory, loop_config, effects, seed)
 
 
 def _models_of(
@@ -259,9 +266,14 @@ def open_model(spec: str, out: Path | None) -> ChatModel:
 
 
 class LoopSession:
-    """One process's share of a run of the IVE loop (or an ablation, or the random tool selector)."""
+    """One process's share of a run of the IVE loop (or an ablation, or the random tool selector).
 
-    def __init__(self, context: RunContext) -> None:
+    `explorer` builds an Explorer of a method's own in place of the one the config names (see
+    `build_loop`): a method that is the loop with a new explorer is ``lambda context:
+    LoopSession(context, explorer=MyExplorer)``.
+    """
+
+    def __init__(self, context: RunContext, explorer: ExplorerFactory | None = None) -> None:
         self.context = context
         self.config = context.config
         self.agent: LoopAgent = context.config.agent  # type: ignore[assignment]
@@ -270,7 +282,7 @@ class LoopSession:
         self.recorder = context.recorder
         self.memory = Memory()
         self.loop = build_loop(
-            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools, context.models
+            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools, context.models, explorer
         )
 
     def __enter__(self) -> LoopSession:
@@ -291,10 +303,15 @@ class LoopSession:
                 self.loop.remember_start(SceneGraph.parse(episode.agent_graph, objects=objects))
         for step in steps:
             parsed = tools.parse(step.skill, objects)
+            if not parsed.skills:
+                problem = parsed.errors[0].message if parsed.errors else "no skill in it"
+                raise RunError(
+                    f"cannot resume: step {step.step}'s skill {step.skill!r} does not read with the run's tools "
+                    f"({problem}); is the plugin that registers its tool imported?"
+                )
             before = SceneGraph.parse(step.agent_before, objects=objects)
             after = SceneGraph.parse(step.agent_graph, objects=objects)
-            if parsed.skills:
-                self.loop.learn(before, parsed.skills[0], after, step.succeeded, step.outcome.get("message", ""))
+            self.loop.learn(before, parsed.skills[0], after, step.succeeded, step.outcome.get("message", ""))
         for cycle in list(self.store.cycles())[-self.agent.history :]:
             executed = tools.parse("\n".join(cycle.record.get("executed", [])), objects)
             self.loop.history.actions.append(executed.skills)

@@ -136,7 +136,10 @@ def get_method(name: str) -> Method:
     try:
         return _METHODS[name]
     except KeyError:
-        raise MethodError(f"unknown method {name!r}; expected one of {', '.join(_METHODS)}") from None
+        from .plugins import failure_notes
+
+        known = ", ".join(_METHODS)
+        raise MethodError(f"unknown method {name!r}; expected one of {known}{failure_notes()}") from None
 
 
 def parse_method(text: str) -> AgentConfig:

@@ -43,15 +43,17 @@ class ExploreResult:
     plots: tuple[Path, ...] = field(default=())
 
 
-def check_config(config: ExploreConfig) -> None:
+def check_config(config: ExploreConfig, given: frozenset[str] = frozenset()) -> None:
     """Everything about `config` that can be checked before a run directory is made: its world, its
-    method (registered, extras installed); ConfigError saying what is wrong."""
-    check_world(config.world)
-    method = method_for(config.agent)
-    method.check_installed()
+    method (registered, extras installed), its agent's own `check(given)`; ConfigError saying what is
+    wrong. `given` names what the caller passes instead of the config's (``robot``, ``tools``,
+    ``models``), which is then not checked."""
+    if "robot" not in given:
+        check_world(config.world)
+    method_for(config.agent).check_installed()
     check = getattr(config.agent, "check", None)
     if callable(check):
-        check()
+        check(given)
 
 
 def explore(
@@ -73,10 +75,10 @@ def explore(
     out = Path(out)
     if (out / STORE_FILE).exists():
         raise ConfigError(f"{out} already holds a run: continue it with `ive explore --resume {out}`")
-    if robot is None:
-        check_config(config)
-    else:
-        method_for(config.agent).check_installed()
+    if tools is not None and hasattr(config.agent, "tools"):  # the config records the tools the run used
+        config = config.replace(agent=config.agent.replace(tools=tuple(tool.name for tool in tools.tools)))
+    given = frozenset(k for k, v in (("robot", robot), ("tools", tools), ("models", models)) if v is not None)
+    check_config(config, given)
     out.mkdir(parents=True, exist_ok=True)
     config.save(out / CONFIG_FILE)
     with RunStore.create(out / STORE_FILE) as store:

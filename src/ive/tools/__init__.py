@@ -32,7 +32,7 @@ from ive.tools.skills import (
     ToolSpec,
     format_skills,
 )
-from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, OnTop, Tool, ToolBox
+from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, Offset, OnTop, Tool, ToolBox
 
 __all__ = [
     "ARRANGE_TOOL",
@@ -57,6 +57,7 @@ __all__ = [
     "InPlace",
     "NumberParam",
     "ObjectParam",
+    "Offset",
     "OnTop",
     "Param",
     "ParsedSkills",

@@ -50,6 +50,14 @@ class AtPoint:
 
 
 @dataclass(frozen=True)
+class Offset:
+    """The object ends on the table displaced by (dx, dy) (m, workspace frame) from where it is."""
+
+    dx: float
+    dy: float
+
+
+@dataclass(frozen=True)
 class Cleared:
     """The object ends alone on free table, away from the others (where exactly is not known ahead)."""
 
@@ -59,7 +67,7 @@ class InPlace:
     """The object stays where it is (turned, say): its place in the scene graph is unchanged."""
 
 
-Effect = OnTop | Beside | AtPoint | Cleared | InPlace
+Effect = OnTop | Beside | AtPoint | Offset | Cleared | InPlace
 """Where a skill means to put the object it moves, in the agent's own terms (no ground truth)."""
 
 
