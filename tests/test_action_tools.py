@@ -392,3 +392,20 @@ def test_rotate_sees_when_the_object_did_not_turn(elongated):
     outcome = tools.execute(Skill("rotate", "green diamond", ("90",)))
     assert not outcome.succeeded and outcome.failure == FailureKind.MISPLACED
     assert "not +90" in outcome.message
+
+
+def test_an_object_picked_off_centre_lands_where_the_tool_meant(env):
+    """The cup holds the ring on its band, far from its centre; the tools plan the cup's point so the
+    ring's centre still lands on the tool's point."""
+    tools = ActionTools(env, seed=0)
+    landed = []
+    for cell in ("B3", "D8", "C5"):
+        ring = tools.perceive().objects["blue ring"]
+        grip_offset = math.dist(ring.pick_point[:2], ring.mask_midpoint)
+        outcome = tools.execute(Skill("grid", "blue ring", (cell,)))
+        if not outcome.succeeded:
+            continue
+        centre = env.object_poses()["blue ring"].position
+        landed.append((grip_offset, math.dist(centre[:2], outcome.place_point[:2])))
+        assert outcome.result.place_xy != pytest.approx(outcome.place_point[:2], abs=1e-3)  # the cup went elsewhere
+    assert landed and all(grip > 0.02 and error < 0.01 for grip, error in landed), landed

@@ -26,6 +26,7 @@ from ive.sim import (
     grid_overlay,
     save_snapshot,
 )
+from ive.tools.actions import cup_point
 from ive.world import BACKGROUND_ID, PickPlaceResult, Robot
 
 BLOCKS = [ObjectSpec("block", "yellow"), ObjectSpec("block", "red"), ObjectSpec("round", "blue")]
@@ -166,7 +167,9 @@ def test_every_shape_survives_being_picked_and_put_back():
         objects = [ObjectSpec(s, "red") for s in chunk]
         with TabletopEnv(objects=objects, seed=5) as env:
             for name, pose in env.object_poses().items():
-                result = env.pick_place(seen_point(env, name), pose.position[:2], rotation=0.4)
+                grip = seen_point(env, name)
+                back = cup_point(pose.position[:2], grip, pose.position[:2], 0.4)  # the cup's point that puts it back
+                result = env.pick_place(grip, back, rotation=0.4)
                 assert result.picked == name and result.toppled == () and result.left_workspace == ()
                 assert result.rest_position == pytest.approx(pose.position, abs=0.01)
 
@@ -215,7 +218,8 @@ def test_pulling_a_block_from_under_another_brings_the_top_one_along(blocks):
     assert result.picked == "red block"
     assert "yellow block" in result.moved
     assert Relation("yellow block", STACKED_ON, "red block") in blocks.evaluation_graph().edges
-    assert xy(blocks, "yellow block") == pytest.approx((0.35, -0.35 + 0.025), abs=0.02)
+    held = 0.03  # the cup held the red block 3 cm off its centre, and places it so
+    assert xy(blocks, "yellow block") == pytest.approx((0.35, -0.35 + held + 0.025), abs=0.02)
 
 
 def test_a_block_dropped_half_over_an_edge_falls_off_it(blocks):
@@ -436,3 +440,18 @@ def test_a_hand_moves_any_object_even_one_under_another():
         assert math.dist(moved[:2], (0.6, 0.35)) < 0.01
         with pytest.raises(SceneError, match="no object"):
             env.hand_place("purple cat", (0.5, 0.0))
+
+
+@pytest.mark.parametrize(("place", "rotation"), [((0.45, 0.1), 0.0), ((0.35, -0.3), 1.0), ((0.45, 0.1), math.pi / 2)])
+def test_an_object_gripped_off_centre_keeps_its_offset_from_the_cup(place, rotation):
+    """The cup's points are the commands: the object lands offset from the cup as it was held, turned with it
+    (on free table: a landing on a neighbour moves it on)."""
+    with TabletopEnv(preset="vima5", seed=0) as env:
+        start = env.object_poses()["white heart"].position
+        grip = (start[0] + 0.02, start[1] + 0.01)
+        held = (start[0] - grip[0], start[1] - grip[1])
+        assert env.pick_place(grip, place, rotation).picked == "white heart"
+        end = env.object_poses()["white heart"].position
+        c, s = math.cos(rotation), math.sin(rotation)
+        expected = (place[0] + c * held[0] - s * held[1], place[1] + s * held[0] + c * held[1])
+        assert math.dist(end[:2], expected) < 0.001

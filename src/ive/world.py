@@ -185,7 +185,8 @@ class PickPlaceResult:
 
     Attributes:
         picked: name of the object the suction held, or None if nothing was picked.
-        pick_xy, place_xy: the commanded points (m, workspace frame).
+        pick_xy, place_xy: the commanded points of the cup (m, workspace frame).
+        rotation: the commanded turn (rad, about z).
         rest_position: where the picked object came to rest (m), or None.
         left_workspace: objects that ended outside the workspace (fell off the table).
         toppled: objects whose orientation changed by more than the toppling threshold.
@@ -199,6 +200,7 @@ class PickPlaceResult:
     left_workspace: tuple[str, ...] = ()
     toppled: tuple[str, ...] = ()
     moved: tuple[str, ...] = field(default=())
+    rotation: float = 0.0
 
     @property
     def picked_something(self) -> bool:
@@ -212,8 +214,11 @@ class Robot(Protocol):
     - ``objects``: names of the objects in the scene (what the task tells the agent exists).
     - ``observe()``: current camera views; cheap enough to call after every action.
     - ``pick_place(pick_xy, place_xy, rotation)``: one suction (or grasp) primitive: go above
-      `pick_xy`, descend until contact, attach the topmost body touched, lift, move above `place_xy`,
-      rotate the held object by `rotation` radians about z, descend until contact, release, settle.
+      `pick_xy`, descend until contact, attach the topmost body touched, lift, move the cup above
+      `place_xy`, turn the held object by `rotation` radians about z (about the cup), descend until
+      contact, release, settle. Both points are the cup's, as a real arm takes them: an object held
+      off-centre keeps that offset (the action tools plan the cup's point from the object's perceived
+      geometry and the grip point, `ive.tools.actions.cup_point`).
 
     `ive.sim.TabletopEnv` implements it in simulation. A real arm implements the same three members;
     for a UR5e with a suction cup driven by `ur_rtde`, for example:

@@ -76,9 +76,13 @@ def put_world_back(world: GroundTruth, seed: int, episode: int, poses: Mapping[s
 
 
 def robot_record(result: PickPlaceResult | None) -> dict[str, Any]:
-    """What the robot reported of a pick-place, as JSON: the object picked, where it came to rest, and
-    what left the workspace or toppled (None, None, [], [] when nothing was executed)."""
+    """What the robot reported of a pick-place, as JSON: the cup's commanded points and turn, the object
+    picked, where it came to rest, and what left the workspace or toppled (None, [] when nothing was
+    executed)."""
     return {
+        "command": None
+        if result is None
+        else {"pick_xy": list(result.pick_xy), "place_xy": list(result.place_xy), "rotation": result.rotation},
         "picked": result.picked if result is not None else None,
         "rest_position": list(result.rest_position) if result is not None and result.rest_position else None,
         "left_workspace": list(result.left_workspace) if result is not None else [],

@@ -266,11 +266,11 @@ class TabletopEnv:
             raise PickPlaceError(f"rotation must be a finite angle in radians, got {rotation!r}")
         index = self._topmost_object(pick)
         if index is None:
-            return PickPlaceResult(None, pick, place)
+            return PickPlaceResult(None, pick, place, rotation=rotation)
         self._observation = None
         before = self._raw_poses()
-        _Primitive(self, index).run(place, rotation)
-        return self._report(index, pick, place, before)
+        _Primitive(self, index).run(place, rotation, grip=pick)
+        return self._report(index, pick, place, before, rotation)
 
     def hand_place(self, name: str, place_xy: tuple[float, float], rotation: float = 0.0) -> PickPlaceResult:
         """Move object `name` by hand, no robot: lift it (what rests on it rides along or slides off),
@@ -292,7 +292,7 @@ class TabletopEnv:
         self._observation = None
         before = self._raw_poses()
         _Primitive(self, index).run(place, rotation)
-        return self._report(index, (float(position[0]), float(position[1])), place, before)
+        return self._report(index, (float(position[0]), float(position[1])), place, before, rotation)
 
     # --- ground truth (evaluation only) -----------------------------------------------------
 
@@ -352,7 +352,7 @@ class TabletopEnv:
         return [p.getBasePositionAndOrientation(o.body, physicsClientId=self._client) for o in self._objects]
 
     def _report(
-        self, index: int, pick: tuple[float, float], place: tuple[float, float], before: list
+        self, index: int, pick: tuple[float, float], place: tuple[float, float], before: list, rotation: float
     ) -> PickPlaceResult:
         after = self._raw_poses()
         names = self.objects
@@ -365,7 +365,7 @@ class TabletopEnv:
             if not self.workspace.contains(p1[0], p1[1]) or p1[2] < self.workspace.table_z - 0.05:
                 left.append(names[i])
         rest = tuple(float(v) for v in after[index][0])
-        return PickPlaceResult(names[index], pick, place, rest, tuple(left), tuple(toppled), tuple(moved))
+        return PickPlaceResult(names[index], pick, place, rest, tuple(left), tuple(toppled), tuple(moved), rotation)
 
 
 def _floats(values: Sequence[float]) -> tuple[float, ...]:
@@ -408,8 +408,11 @@ class _Primitive:
         self.body = env._objects[index].body
         self.others = [o.body for i, o in enumerate(env._objects) if i != index]
 
-    def run(self, place: tuple[float, float], rotation: float) -> None:
+    def run(self, place: tuple[float, float], rotation: float, grip: tuple[float, float] | None = None) -> None:
+        """Attach, lift, carry the grip point over `place` (the cup's point: the object keeps its offset from
+        the cup, turned by `rotation`; `grip` None grips the object's centre), descend, release, settle."""
         position, orientation = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)
+        self.grip_offset = (0.0, 0.0) if grip is None else (position[0] - grip[0], position[1] - grip[1])
         set_asleep(self.client, [self.body], False)
         constraint = p.createConstraint(
             self.body,
@@ -470,9 +473,13 @@ class _Primitive:
         return riders
 
     def _carry(self, place: tuple[float, float], rotation: float):
-        """Teleport the held object (and its riders) over `place`, turned by `rotation`, just above the support."""
+        """Teleport the held object (and its riders) so the cup's point is over `place`, the object turned by
+        `rotation` about it, just above the support."""
         c = self.client
         held_pos, held_orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        dx, dy = self.grip_offset
+        cos, sin = math.cos(rotation), math.sin(rotation)
+        place = (place[0] + cos * dx - sin * dy, place[1] + sin * dx + cos * dy)  # where the object's centre goes
         turn = p.getQuaternionFromEuler((0, 0, rotation))
         new_orn = p.multiplyTransforms((0, 0, 0), turn, (0, 0, 0), held_orn)[1]
         group = [self.body, *self._riders()]

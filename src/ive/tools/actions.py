@@ -3,17 +3,21 @@
 Pick and place points come from the robot's own RGB-D observation (`ive.perception`: depth,
 segmentation masks, camera model), never from simulator state, so the same tools drive a real arm
 (`ive.world.Robot`). The tool of the skill (`ive.tools.tool.Tool`, found in the `ToolBox`) plans the
-place point and judges the result; this executor does what is common to every tool: find the
-object, refuse what cannot give the intended result (an object that shows no surface wide enough
-for the suction cup is *object covered*: the approach would meet its neighbour; a place point
-beyond the workspace is *target out of reach*), pick at the object's top-surface point
-(`ObjectGeometry.pick_point`), re-observe, and check what the robot reports (it held the right
-object, it stayed on the table and upright) before the tool's own check. Every execution returns a
+place point (where the object's centre, its footprint midpoint, should end) and judges the result;
+this executor does what is common to every tool: find the object, refuse what cannot give the
+intended result (an object that shows no surface wide enough for the suction cup is *object
+covered*: the approach would meet its neighbour; a place point beyond the workspace is *target out
+of reach*), pick at the object's top-surface point (`ObjectGeometry.pick_point`), command the cup's
+place point so the object's centre lands on the tool's point although the cup holds it off-centre
+(`cup_point`), re-observe, and check what the robot reports (it held the right object, it stayed on
+the table and upright) before the tool's own check. Every execution returns a
 `SkillOutcome`; failures are data for the Verifier, never exceptions that stop a run. This module
 knows nothing of PyBullet, models or the evaluation oracle.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -24,7 +28,7 @@ from ive.tools.skills import Skill
 from ive.tools.tool import ToolBox
 from ive.world import DEFAULT_WORKSPACE, PickPlaceResult, Robot, Workspace
 
-__all__ = ["ActionTools"]
+__all__ = ["ActionTools", "cup_point"]
 
 
 class ActionTools:
@@ -70,10 +74,12 @@ class ActionTools:
         plan = self.plan(skill, before)
         if isinstance(plan, SkillOutcome):
             return plan
-        pick = before.objects[skill.obj].pick_point
+        moved = before.objects[skill.obj]
+        pick = moved.pick_point
         rotation = self.tools.tool(skill).rotation(skill)
+        cup = cup_point(plan.xy, pick[:2], moved.mask_midpoint, rotation)
         try:
-            result = self.robot.pick_place(pick[:2], plan.xy, rotation)
+            result = self.robot.pick_place(pick[:2], cup, rotation)
         except Exception as error:  # a real arm's driver can fail in many ways; the run goes on
             message = f"{type(error).__name__}: {error}"
             return SkillOutcome(skill, False, FailureKind.ROBOT_ERROR, message, pick, _xyz(plan))
@@ -108,6 +114,17 @@ class ActionTools:
         notes = [f"{skill.obj!r} tilted over"] if toppled else []  # e.g. lying aslant in a bowl, still on it
         notes += [f"{n!r} fell off the workspace" for n in result.left_workspace if n != skill.obj]
         return outcome(None, "ok" if not notes else f"ok, but {', '.join(notes)}")
+
+
+def cup_point(
+    target: tuple[float, float], grip: tuple[float, float], centre: tuple[float, float], rotation: float
+) -> tuple[float, float]:
+    """Where the cup must go for the object's centre to end at `target`, gripped at `grip` while its
+    centre was at `centre`, and turned by `rotation` (rad) about the cup on the way: the object keeps
+    its offset from the cup, so the cup goes to ``target + R(rotation) (grip - centre)``."""
+    dx, dy = grip[0] - centre[0], grip[1] - centre[1]
+    cos, sin = math.cos(rotation), math.sin(rotation)
+    return (target[0] + cos * dx - sin * dy, target[1] + sin * dx + cos * dy)
 
 
 def _xyz(plan: DropPoint) -> tuple[float, float, float]:
