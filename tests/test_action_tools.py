@@ -167,14 +167,22 @@ def test_arranging_every_object_in_turn_leaves_each_touching_nothing(env):
         assert all(math.dist(before[n].position, after[n].position) < 1e-3 for n in others)
 
 
-def test_arranging_a_base_carries_what_rests_on_it(env):
-    obj, target = central_pair(env)
-    tools = ActionTools(env, seed=2)
-    assert tools.execute(Skill("relation", obj, ("Stacked On", target))).succeeded
-    outcome = tools.execute(Skill("arrange", target))
+@pytest.fixture
+def half_stack(env):
+    """The yellow block lying 3 cm off the white heart's centre: the heart still shows room for the
+    suction cup (with VimaBench's sizes, an object stacked centred on another hides all but slivers)."""
+    poses = env.object_poses()
+    heart = poses["white heart"].position
+    assert env.pick_place(poses["yellow block"].position[:2], (heart[0], heart[1] + 0.03)).picked == "yellow block"
+    assert env.evaluation_graph().relation_between("yellow block", "white heart").relation == "Stacked On"
+    return env
+
+
+def test_arranging_a_base_carries_what_rests_on_it(half_stack):
+    outcome = ActionTools(half_stack, seed=2).execute(Skill("arrange", "white heart"))
     assert outcome.succeeded, outcome
-    assert env.evaluation_graph().relation_between(obj, target) == (obj, "Stacked On", target)
-    assert touching(env, target) == {sim.oracle.TABLE, obj}
+    assert half_stack.evaluation_graph().relation_between("yellow block", "white heart").relation == "Stacked On"
+    assert touching(half_stack, "white heart") == {sim.oracle.TABLE, "yellow block"}
 
 
 def test_arrange_is_reproducible_with_a_seed():
@@ -229,18 +237,23 @@ def test_an_object_showing_only_slivers_and_a_target_with_something_on_it_are_re
         assert onto_covered.result is None
 
 
-def test_moving_an_object_beside_the_one_on_top_of_it_is_refused(env):
+def test_moving_an_object_beside_the_one_on_top_of_it_is_refused(half_stack):
+    refused = ActionTools(half_stack).execute(Skill("relation", "white heart", ("Behind", "yellow block")))
+    assert refused.failure == FailureKind.TARGET_ON_OBJECT and refused.result is None
+
+
+def test_an_object_under_another_shows_no_room_for_the_cup(env):
     obj, target = central_pair(env)
     tools = ActionTools(env)
     assert tools.execute(Skill("relation", obj, ("Stacked On", target))).succeeded
-    refused = tools.execute(Skill("relation", target, ("Behind", obj)))
-    assert refused.failure == FailureKind.TARGET_ON_OBJECT and refused.result is None
+    refused = tools.execute(Skill("arrange", target))
+    assert refused.failure == FailureKind.OBJECT_COVERED and refused.result is None
 
 
 def test_a_cell_holding_another_object_has_nothing_free(env):
     poses = env.object_poses()
-    occupied = env.workspace.cell_at(*poses[env.objects[1]].position[:2])
-    outcome = ActionTools(env).execute(Skill("grid", env.objects[0], (occupied,)))
+    occupied = env.workspace.cell_at(*poses["white heart"].position[:2])
+    outcome = ActionTools(env).execute(Skill("grid", "green star", (occupied,)))  # no room beside the heart
     assert outcome.failure == FailureKind.NOTHING_FREE and outcome.result is None
     assert occupied in outcome.message
 
@@ -360,10 +373,8 @@ def test_a_tool_box_holds_whole_tools():
 
 @pytest.fixture
 def elongated():
-    """A scene whose diamond and pan show their heading from above (the vima5 shapes are near-round)."""
-    specs = [
-        sim.ObjectSpec(shape, colour) for shape, colour in [("diamond", "green"), ("pan", "red"), ("block", "blue")]
-    ]
+    """A scene whose letter E and pan show their heading from above (the vima5 shapes are near-round)."""
+    specs = [sim.ObjectSpec("letter E", "green"), sim.ObjectSpec("pan", "red"), sim.ObjectSpec("block", "blue")]
     env = sim.TabletopEnv(objects=specs, seed=3)
     yield env
     env.close()
@@ -373,11 +384,11 @@ def elongated():
 def test_rotate_turns_an_elongated_object_where_it_stands(elongated, degrees):
     box = ToolBox((*DEFAULT_TOOLS.tools, RotateTool()))
     tools = ActionTools(elongated, tools=box)
-    start = tools.perceive().objects["green diamond"]
-    (skill,) = parse_skills(f"rotate(green diamond, {degrees:g})", elongated.objects, box).skills
+    start = tools.perceive().objects["green letter E"]
+    (skill,) = parse_skills(f"rotate(green letter E, {degrees:g})", elongated.objects, box).skills
     outcome = tools.execute(skill)
     assert outcome.succeeded, outcome
-    after = tools.perceive().objects["green diamond"]
+    after = tools.perceive().objects["green letter E"]
     assert math.dist(start.mask_midpoint, after.mask_midpoint) < 0.03
     turned = (footprint_heading(after)[0] - footprint_heading(start)[0] - degrees + 90) % 180 - 90
     assert abs(turned) < 20  # the footprint's long axis turned by the degrees asked (modulo half a turn)
@@ -389,7 +400,7 @@ def test_rotate_sees_when_the_object_did_not_turn(elongated):
             return 0.0
 
     tools = ActionTools(elongated, tools=ToolBox((*DEFAULT_TOOLS.tools, Stiff())))
-    outcome = tools.execute(Skill("rotate", "green diamond", ("90",)))
+    outcome = tools.execute(Skill("rotate", "green letter E", ("90",)))
     assert not outcome.succeeded and outcome.failure == FailureKind.MISPLACED
     assert "not +90" in outcome.message
 

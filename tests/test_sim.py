@@ -247,8 +247,9 @@ def test_an_object_riding_on_one_put_off_the_table_is_reported_too(blocks):
 
 
 def test_a_block_toppling_over_the_workspace_edge_is_reported(blocks):
-    resting = blocks.object_poses()["red block"]
-    blocks.restore_poses({"red block": ((0.5, 0.46, resting.position[2]), resting.orientation)})
+    red, yellow = (blocks.object_poses()[name].position for name in ("red block", "yellow block"))
+    square = (0.0, 0.0, 0.0, 1.0)  # both blocks square to the axes, so red's edge is at y = 0.46 + 0.035
+    blocks.restore_poses({"red block": ((0.5, 0.46, red[2]), square), "yellow block": (yellow, square)})
     result = blocks.pick_place(xy(blocks, "yellow block"), (0.5, 0.505))  # its centre of mass beyond red's edge
     assert result.picked == "yellow block"
     assert "yellow block" in result.toppled and result.left_workspace == ("yellow block",)

@@ -3,8 +3,15 @@
 Each shape is a list of convex pieces (a polygon at the bottom, the matching polygon at the top), so a
 concave outline (ring, bowl, star, cross, heart, letters) collides as a compound of convex hulls and
 renders as the union of the same pieces. This module is pure NumPy: it knows nothing of PyBullet,
-scenes or agents. Sizes follow VimaBench (`shared/REFERENCE-FACTS.md`): block 0.07 m cube, flat shapes
-and letters 0.13-0.14 m across and 0.035 m tall, bowl 0.17 m, pan 0.16 x 0.24 x 0.03 m.
+scenes or agents.
+
+Sizes follow VimaBench: each outline is built in its own proportions, then scaled per axis to the
+bounding box in `SIZES`, whose source is given per shape. VimaBench scales its "kitting" meshes
+(vima_bench/tasks/assets/kitting/*.obj, 20 units across) by (0.003 k, 0.003 k, 0.001 k / 1.1) with k
+the per-shape factor of replace_fns.py's `_kit_obj_scale_map` (1.6 or 1.8), so a k = 1.6 shape is
+0.096 m across and 0.0291 m tall, a k = 1.8 one 0.108 m and 0.0327 m; the box below is the mesh's own
+extent times that scale, its long side matched to ive's long side (the shapes are laid at a random
+yaw, so which axis is which does not matter).
 """
 
 from __future__ import annotations
@@ -14,8 +21,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
+_K16 = "kitting mesh, k = 1.6"
+_K18 = "kitting mesh, k = 1.8"
+
+SIZES: dict[str, tuple[tuple[float, float, float], str]] = {
+    "block": ((0.07, 0.07, 0.07), "objects.py BLOCK size_range (0.07 m cube)"),
+    "bowl": ((0.17, 0.1617, 0.06), "objects.py BOWL size_range 0.17 m across; ive's 0.06 m height"),
+    "ring": ((0.096, 0.096, 0.0291), f"ring.obj 20 x 20, {_K16}; hole 0.423 of the outer radius"),
+    "heart": ((0.095, 0.1034, 0.0327), f"heart.obj 19.16 x 17.59, {_K18}"),
+    "star": ((0.1089, 0.1036, 0.0327), f"star.obj 19.18 x 20.17, {_K18}"),
+    "cross": ((0.096, 0.096, 0.0291), f"cross.obj 20 x 20, {_K16}"),
+    "round": ((0.096, 0.096, 0.0291), f"round.obj 20 x 20, {_K16}"),
+    "triangle": ((0.096, 0.096, 0.0291), f"triangle.obj 20 x 20, {_K16}"),
+    "pentagon": ((0.1029, 0.0978, 0.0328), f"pentagon.obj 19.05 x 18.12, {_K18}"),
+    "hexagon": ((0.108, 0.0935, 0.0327), f"hexagon.obj 17.32 x 20, {_K18}"),
+    "diamond": ((0.12, 0.096, 0.0291), f"diamond.obj 25 x 20, {_K16}"),
+    "pan": ((0.16, 0.2411, 0.03), "REFERENCE-FACTS (0.16 x 0.24 x 0.03 m; VimaBench's pan is a scanned mesh)"),
+    "letter T": ((0.108, 0.108, 0.0327), f"capital_letter_t.obj 20 x 20, {_K18}"),
+    "letter E": ((0.1021, 0.0575, 0.0327), f"capital_letter_e.obj 10.65 x 18.91, {_K18}"),
+    "letter V": ((0.1021, 0.0845, 0.0327), f"capital_letter_v.obj 15.65 x 18.91, {_K18}"),
+}
+"""Each shape's bounding box (x, y, z in m, in ive's axes) and where the size comes from (VimaBench's
+vima_bench/tasks/components/encyclopedia/objects.py and its kitting meshes)."""
+
 FLAT_HEIGHT = 0.035
-"""Thickness of the flat shapes and letters (VimaBench: 0.032-0.036 m)."""
+"""Thickness the outlines are built with before `SIZES` scales them."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +151,7 @@ def _bowl() -> list[Piece]:
 
 
 def _ring() -> list[Piece]:
-    return _annulus(0.045, 0.07, -FLAT_HEIGHT / 2, FLAT_HEIGHT / 2, 10)
+    return _annulus(0.423 * 0.07, 0.07, -FLAT_HEIGHT / 2, FLAT_HEIGHT / 2, 10)
 
 
 def _heart() -> list[Piece]:
@@ -234,8 +264,15 @@ def shape_geometry(name: str) -> ShapeGeometry:
     if name not in _BUILDERS:
         raise UnknownShapeError(f"unknown shape {name!r}; expected one of {list(SHAPES)}")
     if name not in _CACHE:
-        _CACHE[name] = ShapeGeometry(name, tuple(_BUILDERS[name]()))
+        _CACHE[name] = ShapeGeometry(name, tuple(_scaled(_BUILDERS[name](), SIZES[name][0])))
     return _CACHE[name]
+
+
+def _scaled(pieces: list[Piece], size: tuple[float, float, float]) -> list[Piece]:
+    """`pieces` scaled per axis about the body origin so their bounding box is `size`."""
+    vertices = np.concatenate([p.vertices for p in pieces])
+    factor = np.asarray(size) / (vertices.max(axis=0) - vertices.min(axis=0))
+    return [Piece(p.bottom * factor, p.top * factor) for p in pieces]
 
 
 def colour_rgb(name: str) -> tuple[float, float, float]:
