@@ -238,3 +238,21 @@ def test_a_random_scene_keeps_its_objects_across_episodes(tmp_path: Path):
     assert len(episodes) == 2 and episodes[0].seed != episodes[1].seed
     names = {frozenset(e.poses) for e in episodes} | {frozenset(s.poses) for s in steps}
     assert len(names) == 1 and len(next(iter(names))) == 4
+
+
+def test_names_with_capitals_and_hyphens_survive_a_run_and_its_summary(tmp_path: Path):
+    from ive.sim import ObjectSpec, TabletopEnv
+
+    objects = [ObjectSpec("L-shaped block", "red"), ObjectSpec("letter E", "green"), ObjectSpec("block", "blue")]
+    names = {"red L-shaped block", "green letter E", "blue block"}
+    with TabletopEnv(objects=objects, seed=4) as world:
+        result = explore(config_for("random", steps=6, save_frames=False), tmp_path / "names", robot=world)
+    with RunStore.open(tmp_path / "names" / "run.sqlite") as store:
+        steps = list(store.steps())
+    for step in steps:
+        assert set(SceneGraph.parse(step.eval_graph).nodes) == names  # parsed without an object list
+        assert set(SceneGraph.parse(step.agent_graph).nodes) == names
+        assert set(step.poses) == names
+    assert result.metrics["unique_scene_graphs"] >= 1
+    lines = runner.invoke(app, ["runs", "steps", str(tmp_path / "names")]).output.splitlines()
+    assert "red L-shaped block" in json.loads(lines[0])["eval_graph"]

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from ive.scene import SceneGraph
 from ive.tools import (
     DEFAULT_TOOLS,
     RELATIONS,
@@ -411,3 +412,11 @@ def test_a_tool_name_registers_once():
 def test_a_tool_must_move_an_object_first():
     with pytest.raises(ValueError, match="first parameter"):
         ToolSpec("spin", "spin", (NumberParam("DEGREES"),))
+
+
+def test_a_reply_matches_object_names_whatever_their_case_spacing_and_hyphens():
+    objects = ("red L-shaped block", "green letter E")
+    parsed = parse_skills("move(Red L Shaped Block, Stacked On, green_letter_e)", objects)
+    assert parsed.skills == (Skill("relation", "red L-shaped block", ("Stacked On", "green letter E")),)
+    graph = SceneGraph.parse("Nodes: red l-shaped block, GREEN LETTER E\nRelations:", objects=objects)
+    assert graph.nodes == ("green letter E", "red L-shaped block")

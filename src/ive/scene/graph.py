@@ -30,6 +30,12 @@ def _normalize(text: str) -> str:
     return " ".join(text.lower().split())
 
 
+def _as_written(text: str) -> str:
+    """A name as it was written: quotes and surrounding space dropped, inner spacing collapsed; its case,
+    hyphens and underscores kept."""
+    return " ".join(text.strip().strip(_QUOTES).split())
+
+
 class SceneGraphError(ValueError):
     """A scene graph that breaks its own rules (an edge to an unknown node, two relations on a pair)."""
 
@@ -226,8 +232,11 @@ class SceneGraph:
         underscores for spaces (``red_cross`` is ``red cross``), the paper's own missing comma
         (``<obj_b, Near obj_c>``), empty relation lists, and a ``<start_graph>`` wrapper. When
         `objects` is given, names are matched to it (case-insensitively) and anything else is an
-        error; otherwise the nodes are those listed (plus any named in a relation). A symmetric
-        relation on a pair that also has a directed relation is implied by it and dropped.
+        error; otherwise the nodes are those listed (plus any named in a relation), each keeping the
+        spelling it was first written with (capitals and hyphens included: ``L-shaped block``), and
+        later mentions that differ only in case, spacing, quotes, underscores or hyphens name the same
+        node. A symmetric relation on a pair that also has a directed relation is implied by it and
+        dropped.
 
         Raises:
             SceneGraphParseError: naming the fragment that could not be read.
@@ -250,6 +259,7 @@ class _Parser:
         self.known: dict[str, str] | None = None
         if objects is not None:
             self.known = {_normalize(name): name for name in objects}
+        self.written: dict[str, str] = {}  # without `objects`: each name's first spelling, by its key
 
     def parse(self, text: str) -> SceneGraph:
         body = _strip_graph_tags(text)
@@ -276,7 +286,7 @@ class _Parser:
         if not key:
             raise SceneGraphParseError("empty object name", raw)
         if self.known is None:
-            return key
+            return self.written.setdefault(key, _as_written(raw))
         if key not in self.known:
             raise SceneGraphParseError(f"unknown object (known: {sorted(self.known.values())})", raw.strip())
         return self.known[key]

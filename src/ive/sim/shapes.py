@@ -40,6 +40,7 @@ SIZES: dict[str, tuple[tuple[float, float, float], str]] = {
     "letter T": ((0.108, 0.108, 0.0327), f"capital_letter_t.obj 20 x 20, {_K18}"),
     "letter E": ((0.1021, 0.0575, 0.0327), f"capital_letter_e.obj 10.65 x 18.91, {_K18}"),
     "letter V": ((0.1021, 0.0845, 0.0327), f"capital_letter_v.obj 15.65 x 18.91, {_K18}"),
+    "L-shaped block": ((0.096, 0.096, 0.0291), f"right_angle.obj 20 x 20, {_K16}"),
 }
 """Each shape's bounding box (x, y, z in m, in ive's axes) and where the size comes from (VimaBench's
 vima_bench/tasks/components/encyclopedia/objects.py and its kitting meshes)."""
@@ -209,6 +210,13 @@ def _letter_v() -> list[Piece]:
     return _flat([_bar((0.06, -0.055), (-0.055, -0.005), w), _bar((0.06, 0.055), (-0.055, 0.005), w)])
 
 
+def _l_shape() -> list[Piece]:
+    w = 0.04  # two arms of one width meeting at a right angle, as VimaBench's right_angle.obj
+    polygons = [_rect(-0.05 + w / 2, 0, w, 0.1), _rect(w / 2, -0.05 + w / 2, 0.1 - w, w)]
+    shift = _center_offset(polygons)
+    return _flat([p - shift for p in polygons])
+
+
 def _center_offset(polygons: list[np.ndarray]) -> np.ndarray:
     points = np.concatenate(polygons)
     return (points.max(axis=0) + points.min(axis=0)) / 2
@@ -230,6 +238,7 @@ _BUILDERS = {
     "letter T": _letter_t,
     "letter E": _letter_e,
     "letter V": _letter_v,
+    "L-shaped block": _l_shape,
 }
 
 SHAPES: tuple[str, ...] = tuple(_BUILDERS)
