@@ -50,12 +50,13 @@ def ground_truth_agrees(env: TabletopEnv, skill: Skill, outcome: SkillOutcome) -
     poses = env.object_poses()
     if skill.tool == "grid":
         x, y, _ = poses[skill.obj].position
-        return env.workspace.cell_at(x, y) == skill.cell
+        return env.workspace.cell_at(x, y) == skill.args[0]
     if skill.tool == "arrange":
         touching = {c.b if c.a == skill.obj else c.a for c in env.contacts() if skill.obj in (c.a, c.b)}
         return touching <= {TABLE} and (outcome.result is None or not outcome.disturbed)
+    relation = skill.args[0]
     edge = env.evaluation_graph(FINE).relation_between(skill.obj, skill.target or "")
-    wanted = {(skill.obj, skill.relation, skill.target), (skill.target, INVERSE[skill.relation or ""], skill.obj)}
+    wanted = {(skill.obj, relation, skill.target), (skill.target, INVERSE[relation], skill.obj)}
     return edge is not None and tuple(edge) in wanted
 
 

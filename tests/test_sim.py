@@ -19,6 +19,7 @@ from ive.sim import (
     PRESETS,
     SHAPES,
     ObjectSpec,
+    PhysicsConfig,
     PickPlaceError,
     SceneError,
     TabletopEnv,
@@ -456,3 +457,24 @@ def test_an_object_gripped_off_centre_keeps_its_offset_from_the_cup(place, rotat
         c, s = math.cos(rotation), math.sin(rotation)
         expected = (place[0] + c * held[0] - s * held[1], place[1] + s * held[0] + c * held[1])
         assert math.dist(end[:2], expected) < 0.001
+
+
+def test_a_swept_carry_pushes_what_stands_in_its_way_and_a_teleport_does_not():
+    def carry_over_the_block(physics: PhysicsConfig) -> PickPlaceResult:
+        with TabletopEnv(objects=BLOCKS, seed=1, physics=physics) as env:
+            square = (0.0, 0.0, 0.0, 1.0)
+            poses = env.object_poses()
+            env.restore_poses(
+                {
+                    "yellow block": ((0.5, -0.3, poses["yellow block"].position[2]), square),
+                    "red block": ((0.5, 0.0, poses["red block"].position[2]), square),  # in the way
+                    "blue round": ((0.3, 0.4, poses["blue round"].position[2]), square),
+                }
+            )
+            return env.pick_place((0.5, -0.3), (0.5, 0.3))
+
+    assert carry_over_the_block(PhysicsConfig()).moved == ()
+    low = carry_over_the_block(PhysicsConfig(carry="swept", travel_height=0.0))  # at the lift height, 6 cm up
+    assert low.picked == "yellow block" and "red block" in low.moved
+    high = carry_over_the_block(PhysicsConfig(carry="swept"))  # VimaBench's 0.32 m: over it
+    assert high.moved == () and math.dist(high.rest_position[:2], (0.5, 0.3)) < 0.01

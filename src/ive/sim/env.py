@@ -63,7 +63,14 @@ REACH_MARGIN = 0.25
 
 @dataclass(frozen=True)
 class PhysicsConfig:
-    """Physics and primitive settings; the defaults reach the speed targets (see the module docstring)."""
+    """Physics and primitive settings; the defaults reach the speed targets (see the module docstring).
+
+    `carry` is how the held object travels from the pick to the place point: ``teleport`` (the
+    default, see the module docstring) or ``swept``: with physics running, up to `travel_height`
+    above the table (VimaBench's primitive travels 0.32 m up), across at `travel_speed` m/s while
+    turning, and down until contact, so objects resting on it ride by friction alone and anything in
+    its way is pushed (what `benchmarks/bench_carry.py` measures the teleport against).
+    """
 
     timestep: float = 1 / 240
     solver_iterations: int = 20
@@ -80,6 +87,13 @@ class PhysicsConfig:
     max_settle_steps: int = 360
     moved_threshold: float = 0.01
     topple_threshold: float = math.radians(30)
+    carry: str = "teleport"
+    travel_height: float = 0.32
+    travel_speed: float = 0.6
+
+    def __post_init__(self) -> None:
+        if self.carry not in ("teleport", "swept"):
+            raise ValueError(f"carry must be 'teleport' or 'swept', got {self.carry!r}")
 
 
 DEFAULT_PHYSICS = PhysicsConfig()
@@ -430,9 +444,13 @@ class _Primitive:
         try:
             target = (position[0], position[1], position[2] + self.cfg.lift_height)
             self._move(constraint, position, target, orientation, self.cfg.lift_speed, stop_on_contact=False)
-            start, orientation = self._carry(place, rotation)
+            if self.cfg.carry == "swept":
+                start, orientation = self._sweep(constraint, place, rotation)
+                end = (start[0], start[1], self.env.workspace.table_z - 0.05)
+            else:
+                start, orientation = self._carry(place, rotation)
+                end = (start[0], start[1], start[2] - self.cfg.max_descend)
             self._hold(constraint, start, orientation)
-            end = (start[0], start[1], start[2] - self.cfg.max_descend)
             self._move(constraint, start, end, orientation, self.cfg.descend_speed, stop_on_contact=True)
         finally:
             p.removeConstraint(constraint, physicsClientId=self.client)
@@ -495,6 +513,28 @@ class _Primitive:
             p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=c)
             p.resetBaseVelocity(body, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         return origin, new_orn
+
+    def _sweep(self, constraint: int, place: tuple[float, float], rotation: float):
+        """Carry the held object with physics running: up to the travel height, across (turning), to just
+        above `place` (the cup's point, offset as `_carry` keeps it); returns the pivot and orientation."""
+        c = self.client
+        held_pos, held_orn = p.getBasePositionAndOrientation(self.body, physicsClientId=c)
+        dx, dy = self.grip_offset
+        cos, sin = math.cos(rotation), math.sin(rotation)
+        centre = (place[0] + cos * dx - sin * dy, place[1] + sin * dx + cos * dy)
+        turn = p.getQuaternionFromEuler((0, 0, rotation))
+        new_orn = p.multiplyTransforms((0, 0, 0), turn, (0, 0, 0), held_orn)[1]
+        height = max(held_pos[2], self.env.workspace.table_z + self.cfg.travel_height)
+        up = (held_pos[0], held_pos[1], height)
+        self._move(constraint, held_pos, up, held_orn, self.cfg.lift_speed, stop_on_contact=False)
+        over = (centre[0], centre[1], height)
+        steps = max(1, math.ceil(math.dist(up, over) / (self.cfg.travel_speed * self.cfg.timestep)))
+        for k in range(1, steps + 1):
+            t = k / steps
+            pivot = tuple(a + (b - a) * t for a, b in zip(up, over, strict=True))
+            self._hold(constraint, pivot, p.getQuaternionSlerp(held_orn, new_orn, t))
+            p.stepSimulation(physicsClientId=c)
+        return over, new_orn
 
     def _group_extent(self, group, relative, origin, orientation):
         """Lowest z and xy box of the group if the held object's frame were at `origin` (z relative to it)."""
