@@ -94,18 +94,35 @@ def test_each_direction_lands_on_the_right_side(env, relation):
     assert touching(env, obj) == {sim.oracle.TABLE}
 
 
-def test_words_mean_these_workspace_directions(env):
-    """The convention the docs state: In Front Of = smaller y, Behind = larger y, Left = smaller x, Right = larger x."""
-    assert DIRECTIONS == {
-        "In Front Of": (1, -1),
-        "Behind": (1, +1),
-        "To The Left Of": (0, -1),
-        "To The Right Of": (0, +1),
-    }
-    obj, target = central_pair(env)
-    assert ActionTools(env).execute(Skill("relation", obj, ("In Front Of", target))).succeeded
-    poses = env.object_poses()
-    assert poses[obj].position[1] < poses[target].position[1]
+SIDES = {  # (image axis: 0 = rows, 1 = columns, sign) of where the moved object must appear, in both views
+    "To The Left Of": (1, -1),
+    "To The Right Of": (1, +1),
+    "In Front Of": (0, +1),  # nearer the front camera: lower in the top view and in the front view
+    "Behind": (0, -1),
+}
+
+
+def centroid(view, object_id: int) -> np.ndarray:
+    rows, cols = np.nonzero(view.mask(object_id))
+    return np.array([rows.mean(), cols.mean()])
+
+
+@pytest.mark.parametrize("relation", list(SIDES))
+def test_directions_mean_what_the_images_show(world, relation):
+    """move(white heart, DIRECTION, blue ring) puts the heart on that side of the ring in the top and the
+    front view alike, as a person or a model looking at them names it."""
+    axis, sign = SIDES[relation]
+    for seed in range(8):  # a layout with room on that side of the ring
+        world.reset(seed)
+        outcome = ActionTools(world, seed=seed).execute(Skill("relation", "white heart", (relation, "blue ring")))
+        if outcome.succeeded:
+            break
+    assert outcome.succeeded, outcome
+    observation = world.observe()
+    heart, ring = observation.objects["white heart"], observation.objects["blue ring"]
+    for view in (observation.top, observation.front):
+        offset = centroid(view, heart) - centroid(view, ring)
+        assert sign * offset[axis] > 2, (view.name, relation, offset)  # on the named side, by whole pixels
 
 
 def free_cells(env, rows: str = "BCD", columns: tuple[str, ...] | None = None) -> list[str]:
@@ -260,8 +277,11 @@ def test_a_cell_holding_another_object_has_nothing_free(env):
 
 def test_beside_a_target_at_the_workspace_edge_is_out_of_reach(env):
     tools = ActionTools(env)
-    assert tools.execute(Skill("grid", env.objects[0], ("E5",))).succeeded
-    beyond = tools.execute(Skill("relation", env.objects[1], ("To The Right Of", env.objects[0])))
+    assert tools.execute(Skill("grid", env.objects[0], ("E5",))).succeeded  # the row nearest the front camera
+    beyond = tools.execute(Skill("relation", env.objects[1], ("In Front Of", env.objects[0])))
+    assert beyond.failure == FailureKind.TARGET_OUT_OF_REACH and beyond.result is None
+    assert tools.execute(Skill("grid", env.objects[2], ("C10",))).succeeded  # the column at the right edge
+    beyond = tools.execute(Skill("relation", env.objects[3], ("To The Right Of", env.objects[2])))
     assert beyond.failure == FailureKind.TARGET_OUT_OF_REACH and beyond.result is None
 
 
@@ -349,15 +369,15 @@ def test_a_tool_added_to_the_box_is_parsed_and_executed_with_no_change_elsewhere
     box = ToolBox((*DEFAULT_TOOLS.tools, Shift()))
     obj, _ = central_pair(env)
     x, y, _ = env.object_poses()[obj].position
-    towards_centre = "To The Right Of" if x < 0.5 else "To The Left Of"
+    towards_centre = "To The Right Of" if y < 0 else "To The Left Of"
     answer = f"1. shift({obj.replace(' ', '_')}, {towards_centre.lower()})"
     (skill,) = parse_skills(answer, env.objects, box).skills
     assert "4. `shift(obj_a, DIRECTION)`" in box.action_types_block()
 
     outcome = ActionTools(env, tools=box).execute(skill)
     assert outcome.succeeded, outcome
-    moved_x = env.object_poses()[obj].position[0] - x
-    assert moved_x == pytest.approx(0.05 if x < 0.5 else -0.05, abs=0.01)
+    moved_y = env.object_poses()[obj].position[1] - y
+    assert moved_y == pytest.approx(0.05 if y < 0 else -0.05, abs=0.01)
     assert ActionTools(env).execute(skill).failure == FailureKind.UNKNOWN_TOOL  # the default box lacks it
 
 

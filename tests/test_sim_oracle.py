@@ -3,7 +3,17 @@
 from __future__ import annotations
 
 from ive.scene.graph import NEAR, STACKED_ON, Relation
-from ive.sim.oracle import BEHIND, IN_FRONT_OF, LEFT_OF, TABLE, Contact, ObjectPose, OracleConfig, evaluation_graph
+from ive.sim.oracle import (
+    BEHIND,
+    IN_FRONT_OF,
+    LEFT_OF,
+    RIGHT_OF,
+    TABLE,
+    Contact,
+    ObjectPose,
+    OracleConfig,
+    evaluation_graph,
+)
 
 
 def box(x: float, y: float, z0: float, size: float = 0.07) -> ObjectPose:
@@ -37,10 +47,12 @@ def test_near_is_coarse_objects_a_hand_apart_are_unrelated():
     assert evaluation_graph(poses, config=OracleConfig(near_gap=0.06)).edges == (Relation("a", NEAR, "b"),)
 
 
-def test_the_fine_level_names_directions():
-    poses = {"a": box(0.4, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}
+def test_the_fine_level_names_directions_as_the_images_show_them():
+    poses = {"a": box(0.4, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}  # a nearer the robot: farther from the front camera
     graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
-    assert graph.edges == (Relation("a", LEFT_OF, "b"),)
+    assert graph.edges == (Relation("a", BEHIND, "b"),)
+    poses = {"a": box(0.6, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}
+    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", IN_FRONT_OF, "b"),)
 
 
 def test_an_object_on_a_thin_floor_is_stacked_but_one_leaning_from_the_table_is_not():
@@ -53,9 +65,9 @@ def test_an_object_on_a_thin_floor_is_stacked_but_one_leaning_from_the_table_is_
     assert STACKED_ON not in {e.relation for e in graph}
 
 
-def test_the_fine_level_uses_y_for_front_and_behind_and_drops_far_pairs():
+def test_the_fine_level_uses_y_for_left_and_right_and_drops_far_pairs():
     poses = {"a": box(0.5, -0.1, 0.0), "b": box(0.5, 0.0, 0.0), "c": box(0.5, 0.3, 0.0)}
     graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
-    assert graph.edges == (Relation("a", IN_FRONT_OF, "b"),)
+    assert graph.edges == (Relation("a", LEFT_OF, "b"),)
     poses = {"a": box(0.5, 0.1, 0.0), "b": box(0.5, 0.0, 0.0)}
-    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", BEHIND, "b"),)
+    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", RIGHT_OF, "b"),)

@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING, Protocol, overload, runtime_checkable
 
 import numpy as np
 
+from ive.scene.graph import BEHIND, IN_FRONT_OF, TO_THE_LEFT_OF, TO_THE_RIGHT_OF
+
 if TYPE_CHECKING:
     from ive.scene.graph import SceneGraph
 
@@ -98,6 +100,31 @@ def _parse_cell(cell: str) -> tuple[int, int]:
 
 
 DEFAULT_WORKSPACE = Workspace()
+
+
+DIRECTIONS: dict[str, tuple[int, int]] = {
+    IN_FRONT_OF: (0, +1),
+    BEHIND: (0, -1),
+    TO_THE_LEFT_OF: (1, -1),
+    TO_THE_RIGHT_OF: (1, +1),
+}
+"""The four directions, as a person or a model sees them in the images: relation -> (workspace axis,
+sign) of where "a <relation> b" puts a relative to b. The one definition the action tools, the
+oracle's directions, the prompts and the docs follow.
+
+===================  ===========  ==============================  ====================================
+relation             axis, sign   in the workspace frame          in the images
+===================  ===========  ==============================  ====================================
+``In Front Of``      x, +         larger x (away from the robot)  nearer the front camera; lower in both views
+``Behind``           x, -         smaller x (towards the robot)   farther from the front camera; higher
+``To The Left Of``   y, -         smaller y                       to the left in both views
+``To The Right Of``  y, +         larger y                        to the right in both views
+===================  ===========  ==============================  ====================================
+
+The top camera's rows follow x downwards and its columns y rightwards; the front camera looks back
+at the robot from beyond x = 0.75 m, 45 degrees above the table, so it shows +y to the right too and
+nearer (larger x) objects lower.
+"""
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,14 +11,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from ive.scene.graph import (
-    BEHIND,
-    DEFAULT_RELATIONS,
-    IN_FRONT_OF,
-    STACKED_ON,
-    TO_THE_LEFT_OF,
-    TO_THE_RIGHT_OF,
-)
+from ive.scene.graph import DEFAULT_RELATIONS
+from ive.tools.relation import RELATIONS
 from ive.tools.skills import CellParam, ChoiceParam, NumberParam, ObjectParam
 from ive.world import Workspace
 
@@ -28,8 +22,8 @@ OBJECT = "object"
 NUMBER = "number"
 """A skill argument slot that takes a number (``90``, ``-12.5``)."""
 
-PLACEMENT_RELATIONS = (IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, STACKED_ON)
-"""The paper's relations for ``move(obj_a, RELATION, obj_b)`` (Appendix, Action Types)."""
+PLACEMENT_RELATIONS = RELATIONS
+"""The paper's relations for ``move(obj_a, RELATION, obj_b)`` (Appendix, Action Types): the relation tool's."""
 
 GRID_CELLS = Workspace.cells()
 """The paper's grid cells A1..E10 for ``move(obj_a, GRID_ID)``."""

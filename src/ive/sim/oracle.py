@@ -24,9 +24,9 @@ reproduces the paper's figure (seeds 0-2 gave 72, 83 and 73 in a second measurem
 chosen against the random baseline only, before any agent was compared on it.
 
 ``level="fine"`` keeps Stacked On and replaces Near by a direction for every pair closer than
-`fine_gap` = 8 cm (the paper's relation offset): ``To The Left Of`` / ``To The Right Of`` along x and
-``In Front Of`` / ``Behind`` along y, from the larger centre offset. "a In Front Of b" means a has
-the smaller y; "a To The Left Of b" means a has the smaller x (the action tools' +/- 0.08 m offsets).
+`fine_gap` = 8 cm (the paper's relation offset), from the larger centre offset, as the images show
+it (`ive.world.DIRECTIONS`): "a To The Left Of b" has a to the left of b in both views (smaller y),
+"a In Front Of b" has a nearer the front camera (larger x).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import Literal
 from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.scene.graph import TO_THE_LEFT_OF as LEFT_OF
 from ive.scene.graph import TO_THE_RIGHT_OF as RIGHT_OF
-from ive.world import ObjectPose
+from ive.world import DIRECTIONS, ObjectPose
 
 FINE_RELATIONS = RelationVocabulary(
     names=(STACKED_ON, NEAR, IN_FRONT_OF, BEHIND, LEFT_OF, RIGHT_OF), symmetric=frozenset({NEAR})
@@ -115,11 +115,14 @@ def _supported_by(top: ObjectPose, bottom: ObjectPose, config: OracleConfig) -> 
 
 
 def _direction(a: str, pa: ObjectPose, b: str, pb: ObjectPose) -> Relation:
-    dx = pa.position[0] - pb.position[0]
-    dy = pa.position[1] - pb.position[1]
-    if abs(dx) >= abs(dy):
-        return Relation(a, LEFT_OF if dx < 0 else RIGHT_OF, b)
-    return Relation(a, IN_FRONT_OF if dy < 0 else BEHIND, b)
+    """a's direction from b along the axis of their larger centre offset (`ive.world.DIRECTIONS`)."""
+    offset = (pa.position[0] - pb.position[0], pa.position[1] - pb.position[1])
+    axis = 0 if abs(offset[0]) >= abs(offset[1]) else 1
+    sign = 1 if offset[axis] > 0 else -1
+    return Relation(a, _DIRECTION_OF[(axis, sign)], b)
+
+
+_DIRECTION_OF = {way: relation for relation, way in DIRECTIONS.items()}
 
 
 def _gap_xy(pa: ObjectPose, pb: ObjectPose) -> float:

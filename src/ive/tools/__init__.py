@@ -16,7 +16,7 @@ from ive.tools.arrange import ARRANGE_TOOL, ArrangeTool
 from ive.tools.catalog import DEFAULT_TOOLS, PAPER_TOOLS, known_tools, parse_skills, register_tool, tool_box
 from ive.tools.grid import GRID_TOOL, GridTool
 from ive.tools.outcomes import Failure, FailureKind, SkillOutcome
-from ive.tools.relation import DIRECTIONS, RELATION_TOOL, RELATIONS, RelationTool
+from ive.tools.relation import RELATION_TOOL, RELATIONS, RelationTool
 from ive.tools.rotate import ROTATE_TOOL, RotateTool
 from ive.tools.skills import (
     CellParam,
@@ -33,6 +33,7 @@ from ive.tools.skills import (
     format_skills,
 )
 from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, Offset, OnTop, Tool, ToolBox
+from ive.world import DIRECTIONS
 
 __all__ = [
     "ARRANGE_TOOL",

@@ -1,9 +1,8 @@
 """The Relation-Based Placement tool: ``move(obj_a, RELATION, obj_b)`` (paper, Appendix: Action Tools).
 
-Stacked On the target, or beside it in one of four directions. Directions, in the workspace (robot
-base) frame, as the evaluation oracle's fine level reads them (`ive.sim.oracle`: the larger centre
-offset decides the word) and as the paper's offsets put them (x-offset for left/right, y-offset for
-front/behind); `DIRECTIONS` is that table, and the README's "conventions" shows it in the images.
+Stacked On the target, or beside it in one of four directions, as the images show them
+(`ive.world.DIRECTIONS`, the one definition: To The Left Of is to the left in both views, In Front
+Of nearer the front camera and lower in the top view).
 
 Place: Stacked On the target's mask midpoint at its top + 0.01 m; beside: 0.08 m beyond the
 target's footprint, or the nearest free spot still on that side (`ive.perception.drop_points`).
@@ -39,17 +38,11 @@ from ive.scene.graph import BEHIND, IN_FRONT_OF, STACKED_ON, TO_THE_LEFT_OF, TO_
 from ive.tools.outcomes import Failure, FailureKind
 from ive.tools.skills import ChoiceParam, ObjectParam, Skill, ToolSpec
 from ive.tools.tool import Beside, Effect, OnTop, Tool
+from ive.world import DIRECTIONS
 
 RELATIONS = (IN_FRONT_OF, BEHIND, TO_THE_LEFT_OF, TO_THE_RIGHT_OF, STACKED_ON)
 """The Relation-Based Placement tool's relations, in the paper's order and spelling."""
 
-DIRECTIONS: dict[str, tuple[int, int]] = {
-    IN_FRONT_OF: (1, -1),
-    BEHIND: (1, +1),
-    TO_THE_LEFT_OF: (0, -1),
-    TO_THE_RIGHT_OF: (0, +1),
-}
-"""Relation -> (workspace axis 0 = x / 1 = y, sign): where the moved object ends relative to the target."""
 
 _RELATION_ALIASES = {
     "on": STACKED_ON,
@@ -75,7 +68,11 @@ RELATION_TOOL = ToolSpec(
         ChoiceParam("RELATION", RELATIONS, tuple(sorted(_RELATION_ALIASES.items())), error_kind="unknown_relation"),
         ObjectParam("obj_b"),
     ),
-    description=("Moves one object to a position relative to another.",),
+    description=(
+        "Moves one object to a position relative to another.",
+        "Directions are as seen in the images: To The Left Of / To The Right Of is to the left / right in both "
+        "views; In Front Of is nearer the front camera (lower in both views), Behind farther from it.",
+    ),
     example=("white cup", STACKED_ON, "red plate"),
 )
 
