@@ -63,22 +63,27 @@ def test_settings_scale_learning_starts_with_the_budget():
 
 
 def test_rl_actions_map_to_the_workspace_as_the_gym_env_maps_them():
-    from ive.rl.env import action_space, to_command
+    from ive.rl.recording import PickPlaceCommand
+    from ive.rl.wrappers import DownscaleTopView
+    from ive.sim import TabletopEnv, TabletopGymEnv
     from ive.sim.gym_env import action_box, scale_action
     from ive.world import Workspace
 
     workspace = Workspace()
-    for rotation in (False, True):
-        assert action_space(rotation) == action_box(rotation)
-        action = np.array([-1.0, 1.0, 0.0, 3.0, -0.5][: 5 if rotation else 4])
-        command = to_command(action, workspace, rotation)
-        assert (command.pick, command.place, command.rotation) == scale_action(action, workspace, rotation)
-    command = to_command(np.array([-1.0, 1.0, 0.0, 3.0, 0.5]), workspace, rotation=True)
+    with TabletopEnv(preset="vima5", seed=0) as world:
+        for rotation in (False, True):  # the learner acts in the gym env, through its wrappers
+            env = DownscaleTopView(TabletopGymEnv(world=world, rotation=rotation), (48, 96))
+            assert env.action_space == action_box(rotation)
+            env.reset(options={"layout_seed": 0})
+            action = np.array([-1.0, 1.0, 0.0, 3.0, -0.5][: 5 if rotation else 4])
+            info = env.step(action)[4]
+            assert (info["pick_xy"], info["place_xy"], info["rotation"]) == scale_action(action, workspace, rotation)
+    command = PickPlaceCommand(*scale_action(np.array([-1.0, 1.0, 0.0, 3.0, 0.5]), workspace, rotation=True))
     assert command.pick == (0.25, 0.5) and command.place == (0.5, 0.5)
     assert command.rotation == pytest.approx(np.pi / 2)
     assert command.action_key(workspace) == "A10>C10"  # as ive.runs.explore.action_key names the cells
     with pytest.raises(ValueError, match=r"expected an action of shape \(4,\), got \(5,\)"):
-        to_command(np.zeros(5), workspace, rotation=False)
+        scale_action(np.zeros(5), workspace, rotation=False)
 
 
 # --- intrinsic rewards -------------------------------------------------------------------------

@@ -1,14 +1,20 @@
 """`RLSession`: one process's share of a SAC + RND / SAC + RE3 run (`ive explore --agent sac-rnd|sac-re3`).
 
-SB3 SAC drives the world through `model.learn`: the session's Gymnasium env (`_SessionEnv`) turns each
-action into one pick-place in the run's `TabletopEnv`, computes the step's intrinsic reward, and
-records the interaction with the shared `Recorder`, exactly as every other method's interactions
+SB3 SAC drives the run's world through `model.learn` and a stack of Gymnasium wrappers over one env:
+
+    RecordInteractions(AddIntrinsicReward(DownscaleTopView(TabletopGymEnv(world=world))))
+
+`TabletopGymEnv` (``ive/Tabletop-v0``) turns each action into one pick-place in the world;
+`DownscaleTopView` gives the learner its small channel-first top view; `AddIntrinsicReward` rewards
+the transition (RND or RE3); `RecordInteractions` (`ive.rl.recording`) owns the episode schedule and
+records every interaction with the shared `Recorder`, exactly as every other method's interactions
 are recorded, so the same evaluation scene graphs and metrics come out of the store. The agent is
 reward-free: SAC's only reward is the intrinsic one, recomputed for every sampled batch by
 `IntrinsicReplayBuffer`. Episodes are `config.episode_length` interactions from the seeded layouts
 `episode_seed(seed, episode)` (SB3 sees them as time-limit truncations, so values bootstrap across
 them). `RLSettings.pretrain_steps` reward-free steps come first, on layouts of their own
-(`pretrain_seed`), and are not recorded as interactions.
+(`pretrain_seed`), and are not recorded as interactions. The session keeps the learner, its
+checkpoints, the refill after a kill and the throughput statistics.
 
 Checkpoints (`<run>/rl/`): the SB3 model, its replay buffer and the intrinsic module's state, every
 `RLSettings.checkpoint_every` recorded interactions, at every episode end, after pre-training, at
@@ -26,20 +32,21 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from ive.runs.config import ExploreConfig
-from ive.runs.recorder import OnProgress, Recorder, episode_seed, put_world_back, robot_record, set_poses
+from ive.runs.recorder import OnProgress, Recorder
 from ive.runs.store import PoseRecord, RunStore
-from ive.tools.outcomes import FailureKind
+from ive.sim.gym_env import TabletopGymEnv
 from ive.world import GroundTruth
 
+from .recording import RecordInteractions, pretrain_seed
 from .settings import RLSettings, require_rl
+from .wrappers import AddIntrinsicReward, DownscaleTopView
 
 require_rl()
 
@@ -48,18 +55,14 @@ from stable_baselines3 import SAC  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 from .buffer import IntrinsicReplayBuffer  # noqa: E402
-from .env import PickPlaceCommand, action_space, observation_space, to_command, top_view  # noqa: E402
 from .intrinsic import RE3, RND, IntrinsicReward  # noqa: E402
+
+__all__ = ["CHECKPOINT_DIR", "RLSession", "make_intrinsic", "pretrain_seed"]
 
 log = logging.getLogger(__name__)
 
 CHECKPOINT_DIR = "rl"
 """The learner's checkpoints, inside the run directory."""
-
-
-def pretrain_seed(seed: int, episode: int) -> int:
-    """Layout seed of a pre-training episode: distinct from every recorded episode's `episode_seed`."""
-    return int(np.random.SeedSequence([seed, episode, 1]).generate_state(1)[0])
 
 
 def make_intrinsic(obs_shape: tuple[int, int, int], capacity: int, settings: RLSettings, seed: int):
@@ -90,7 +93,7 @@ class _SAC(SAC):
     """SB3 SAC that times its gradient steps and calls hooks at the points where its state is consistent."""
 
     before_collect: Callable[[], None] | None = None
-    after_store: Callable[[], None] | None = None
+    after_store: Callable[[list[dict[str, Any]]], None] | None = None
     train_seconds: float = 0.0
 
     def collect_rollouts(self, *args: Any, **kwargs: Any):
@@ -98,10 +101,10 @@ class _SAC(SAC):
             self.before_collect()  # the previous step is stored and trained on: a checkpoint is whole here
         return super().collect_rollouts(*args, **kwargs)
 
-    def _store_transition(self, *args: Any, **kwargs: Any) -> None:
-        super()._store_transition(*args, **kwargs)
+    def _store_transition(self, replay_buffer, buffer_action, new_obs, reward, dones, infos) -> None:
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
         if self.after_store is not None:
-            self.after_store()
+            self.after_store(infos)
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         start = time.perf_counter()
@@ -110,30 +113,6 @@ class _SAC(SAC):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "before_collect", "after_store"]
-
-
-class _SessionEnv(gym.Env):
-    """The session's world as SB3 sees it; all the logic is the session's (`_begin`, `_step`)."""
-
-    metadata = {"render_modes": []}
-
-    def __init__(self, session: RLSession) -> None:
-        self.session = session
-        self.observation_space = observation_space(session.settings.image_size)
-        self.action_space = action_space(session.settings.rotation)
-        self.last: np.ndarray | None = None
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        super().reset(seed=seed)
-        self.last = self.session._begin()
-        return self.last, {}
-
-    def step(self, action: np.ndarray):
-        if self.last is None:
-            raise RuntimeError("step() before reset()")
-        obs, reward, truncated, info = self.session._step(np.asarray(action), self.last)
-        self.last = obs
-        return obs, reward, False, truncated, info
 
 
 class RLSession:
@@ -152,25 +131,29 @@ class RLSession:
         self.settings = RLSettings.for_config(config)
         self._threads = torch.get_num_threads()
         torch.set_num_threads(self.settings.torch_threads)
-        self.env = world
+        self.world = world
         try:
             self.recorder = recorder
             self.capacity = max(1, config.steps + self.settings.pretrain_steps)
             self.intrinsic: IntrinsicReward = self._new_intrinsic()
-            self.gym_env = _SessionEnv(self)
+            self.views = DownscaleTopView(
+                TabletopGymEnv(world=world, rotation=self.settings.rotation), self.settings.image_size
+            )
+            self.rewards = AddIntrinsicReward(self.views, self.intrinsic)
+            self.recording = RecordInteractions(
+                self.rewards, recorder, pretrain_steps=self.settings.pretrain_steps, describe=self._describe
+            )
+            self.gym_env = self.recording  # what SB3 drives
             self.venv = DummyVecEnv([lambda: self.gym_env])
             self.model: _SAC | None = None
         except BaseException:
             torch.set_num_threads(self._threads)
             raise
-        self.pretrain_done = 0
         self.buffered = 0  # recorded interactions whose transitions are in the replay buffer
-        self.on_progress: OnProgress | None = None
         self._resuming = False
         self._checkpoint_due = False
         self._train_mark = 0.0
-        self._seconds = {"simulate": 0.0, "intrinsic": 0.0, "learn": 0.0, "checkpoint": 0.0, "wall": 0.0}
-        self._steps_here = 0
+        self._seconds = {"learn": 0.0, "checkpoint": 0.0, "wall": 0.0}
         meta = {"agent": self.settings.name, **self.settings.to_dict()}
         store.set_meta("rl", meta)
 
@@ -191,7 +174,12 @@ class RLSession:
     @property
     def phase(self) -> str:
         """``"pretrain"`` while reward-free pre-training steps remain, then ``"budget"`` (recorded)."""
-        return "pretrain" if self.pretrain_done < self.settings.pretrain_steps else "budget"
+        return self.recording.phase
+
+    @property
+    def pretrain_done(self) -> int:
+        """Pre-training steps taken (in this run, over all its processes)."""
+        return self.recording.pretrain_done
 
     # --- the learner -----------------------------------------------------------------------------
 
@@ -232,9 +220,33 @@ class RLSession:
         if self._checkpoint_due:
             self._checkpoint()
 
-    def _after_store(self) -> None:
-        if self.phase == "budget":
-            self.buffered = self.recorder.steps_done
+    def _after_store(self, infos: list[dict[str, Any]]) -> None:
+        """A transition is in the replay buffer; the step's info says which (`RecordInteractions`)."""
+        info, config = infos[0], self.config
+        if "interaction" in info:
+            done = info["interaction"] + 1
+            self.buffered = done
+            if done % config.episode_length == 0 or done % self.settings.checkpoint_every == 0 or done == config.steps:
+                self._checkpoint_due = True
+        elif info.get("pretrain_step", -1) + 1 == self.settings.pretrain_steps:
+            self._checkpoint_due = True  # pre-training is over
+
+    def _describe(self, reward: float, info: Mapping[str, Any]) -> dict[str, Any]:
+        """The cycle record of a recorded interaction: its reward and what the learner was doing."""
+        assert self.model is not None
+        learned = self.model.train_seconds - self._train_mark
+        self._train_mark = self.model.train_seconds
+        self._seconds["learn"] += learned
+        cycle = {
+            "agent": self.settings.name,
+            "intrinsic_reward": reward,
+            "random_action": self.model.num_timesteps < self.model.learning_starts,
+            "gradient_steps": int(self.model._n_updates),
+            "seconds": {**info["seconds"], "learn": learned},
+        }
+        if isinstance(self.intrinsic, RE3):
+            cycle["beta"] = self.intrinsic.beta
+        return cycle
 
     # --- resuming --------------------------------------------------------------------------------
 
@@ -257,10 +269,10 @@ class RLSession:
             self.intrinsic.load_state_dict(torch.load(directory / "intrinsic.pt", weights_only=False))
         except Exception as error:  # a checkpoint we cannot read must not stop the run
             log.warning("cannot load the learner checkpoint %s (%s): a fresh learner continues", directory, error)
-            self.intrinsic = self._new_intrinsic()
+            self.intrinsic = self.rewards.intrinsic = self._new_intrinsic()
             return
         self.model = self._attach(model)
-        self.pretrain_done = int(state["pretrain_done"])
+        self.recording.pretrain_done = int(state["pretrain_done"])
         self.buffered = int(state["buffered"])
 
     def _refill(self, start: int) -> None:
@@ -272,16 +284,17 @@ class RLSession:
             return
         episodes = {e.episode: e for e in self.store.episodes()}
         previous = next((s for s in steps if s.step == start - 1), None)
-        size = self.settings.image_size
         layout = None
         for step in lost:
             action = step.outcome.get("action")
-            if step.episode != layout:
-                self.env.reset(episodes[step.episode].seed)  # the episode's objects (random scenes differ)
-                layout = step.episode
             same_episode = previous is not None and previous.episode == step.episode
-            obs = self._render(previous.poses if same_episode else episodes[step.episode].poses, size)
-            next_obs = self._render(step.poses, size)
+            before = previous.poses if same_episode else episodes[step.episode].poses
+            if step.episode != layout:  # the episode's objects (random scenes differ)
+                obs = self._view(before, layout_seed=episodes[step.episode].seed)
+                layout = step.episode
+            else:
+                obs = self._view(before)
+            next_obs = self._view(step.poses)
             previous = step
             if action is None:
                 continue
@@ -296,14 +309,19 @@ class RLSession:
             self.buffered = step.step + 1
         log.info("put %d interactions recorded after the checkpoint back into the replay buffer", len(lost))
 
-    def _render(self, poses: dict[str, PoseRecord], size: tuple[int, int]) -> np.ndarray:
-        set_poses(self.env, poses)
-        return top_view(self.env.observe().top.rgb, size)
+    def _view(self, poses: Mapping[str, PoseRecord], layout_seed: int | None = None) -> np.ndarray:
+        """The learner's view of the world with the objects at recorded `poses` (on the layout of
+        `layout_seed`, or the current one)."""
+        options: dict[str, Any] = {"poses": {name: (p.position, p.orientation) for name, p in poses.items()}}
+        if layout_seed is not None:
+            options["layout_seed"] = layout_seed
+        obs, _ = self.views.reset(options=options)
+        return obs
 
     # --- running ---------------------------------------------------------------------------------
 
     def run(self, on_progress: OnProgress | None = None) -> None:
-        self.on_progress = on_progress
+        self.recording.on_progress = on_progress
         if on_progress:
             on_progress(self.recorder.progress())
         if self.model is None:
@@ -321,97 +339,6 @@ class RLSession:
         finally:
             self._seconds["wall"] += time.perf_counter() - start
         self._checkpoint()
-
-    def _begin(self) -> np.ndarray:
-        """Start (or put back) the episode the next step belongs to; returns the observation."""
-        config = self.config
-        if self.phase == "pretrain":
-            self.env.reset(pretrain_seed(config.seed, self.pretrain_done // config.episode_length))
-        else:
-            done = self.recorder.steps_done
-            if done >= config.steps:
-                pass  # the budget is spent (SB3 resets after the last truncation): leave the world as it is
-            elif done % config.episode_length == 0:
-                episode = done // config.episode_length
-                seed = episode_seed(config.seed, episode)
-                self.env.reset(seed)
-                self.recorder.begin_episode(episode, seed, done, None)
-            else:
-                self._put_world_back(done)
-        return top_view(self.env.observe().top.rgb, self.settings.image_size)
-
-    def _put_world_back(self, done: int) -> None:
-        """Mid-episode after a resume: the episode's layout, then the poses the last interaction left."""
-        last = self.store.step(done - 1)
-        if last is None:
-            raise RuntimeError(f"the store has {done} interactions but no step {done - 1}")
-        put_world_back(self.env, self.config.seed, last.episode, last.poses)
-
-    def _step(self, action: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, float, bool, dict[str, Any]]:
-        """One interaction: act, observe, reward, record (in the budget); returns obs, reward, truncated, info."""
-        config, env = self.config, self.env
-        assert self.model is not None
-        command = to_command(action, env.workspace, self.settings.rotation)
-        random_action = self.model.num_timesteps < self.model.learning_starts
-        start = time.perf_counter()
-        result = env.pick_place(command.pick, command.place, command.rotation)
-        observation = env.observe()
-        obs = top_view(observation.top.rgb, self.settings.image_size)
-        simulated = time.perf_counter()
-        reward = float(self.intrinsic.observe(last, obs))
-        rewarded = time.perf_counter()
-        self._seconds["simulate"] += simulated - start
-        self._seconds["intrinsic"] += rewarded - simulated
-        self._steps_here += 1
-        info = {"picked": result.picked, "left_workspace": result.left_workspace, "toppled": result.toppled}
-        if self.phase == "pretrain":
-            self.pretrain_done += 1
-            ended = self.phase == "budget"
-            self._checkpoint_due |= ended
-            return obs, reward, ended or self.pretrain_done % config.episode_length == 0, info
-        learned = self.model.train_seconds - self._train_mark
-        self._train_mark = self.model.train_seconds
-        self._seconds["learn"] += learned
-        step = self.recorder.steps_done
-        picked = result.picked
-        outcome = {
-            "succeeded": picked is not None,
-            "failure": None if picked is not None else str(FailureKind.NOTHING_PICKED),
-            "message": _message(command, result.picked),
-            "pick_point": list(command.pick),
-            "place_point": list(command.place),
-            "rotation": command.rotation,
-            "action": [float(v) for v in np.asarray(action, dtype=np.float32).reshape(-1)],
-            **robot_record(result),
-            "disturbed": list(result.moved),
-        }
-        cycle = {
-            "agent": self.settings.name,
-            "intrinsic_reward": reward,
-            "random_action": random_action,
-            "gradient_steps": int(self.model._n_updates),
-            "seconds": {"simulate": simulated - start, "intrinsic": rewarded - simulated, "learn": learned},
-        }
-        if isinstance(self.intrinsic, RE3):
-            cycle["beta"] = self.intrinsic.beta
-        self.recorder.record(
-            step=step,
-            cycle=step,
-            skill=command.skill(),
-            outcome=outcome,
-            succeeded=picked is not None,
-            action=command.action_key(env.workspace),
-            observation=observation,
-            new_cycle=cycle,
-            calls=(),
-        )
-        if self.on_progress:
-            self.on_progress(self.recorder.progress())
-        done = step + 1
-        truncated = done % config.episode_length == 0
-        if truncated or done % self.settings.checkpoint_every == 0 or done == config.steps:
-            self._checkpoint_due = True
-        return obs, reward, truncated, info
 
     # --- checkpoints -----------------------------------------------------------------------------
 
@@ -463,8 +390,9 @@ class RLSession:
         if self.model is None:
             return
         previous = self.store.get_meta("rl_stats", {}) or {}
-        seconds = {k: previous.get("seconds", {}).get(k, 0.0) + v for k, v in self._seconds.items()}
-        env_steps = previous.get("env_steps", 0) + self._steps_here
+        here = {**self.rewards.seconds, **self._seconds}  # simulate, intrinsic, learn, checkpoint, wall
+        seconds = {k: previous.get("seconds", {}).get(k, 0.0) + v for k, v in here.items()}
+        env_steps = previous.get("env_steps", 0) + self.rewards.steps
         stats = {
             "env_steps": env_steps,
             "recorded_steps": self.recorder.steps_done,
@@ -480,11 +408,5 @@ class RLSession:
         }
         self.store.set_meta("rl_stats", stats)
         self._seconds = dict.fromkeys(self._seconds, 0.0)
-        self._steps_here = 0
-
-
-def _message(command: PickPlaceCommand, picked: str | None) -> str:
-    (px, py), (qx, qy) = command.pick, command.place
-    if picked is None:
-        return f"nothing to pick at ({px:.3f}, {py:.3f})"
-    return f"picked {picked} at ({px:.3f}, {py:.3f}), placed it at ({qx:.3f}, {qy:.3f})"
+        self.rewards.seconds = dict.fromkeys(self.rewards.seconds, 0.0)
+        self.rewards.steps = 0

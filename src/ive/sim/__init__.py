@@ -2,14 +2,17 @@
 
 `TabletopEnv` implements `ive.world.Robot` (what the agent may use: `objects`, `observe`,
 `pick_place`) and adds ground truth for evaluation only (`object_poses`, `contacts`,
-`evaluation_graph`). `TabletopGymEnv` wraps it for RL baselines. Nothing here knows about agents
-or models.
+`evaluation_graph`). `TabletopGymEnv` is a world as a Gymnasium env, registered here as
+``ive/Tabletop-v0`` (``gymnasium.make("ive/Tabletop-v0", world=env)`` after ``import ive.sim``, or
+``gymnasium.make("ive.sim:ive/Tabletop-v0")`` without it). Nothing here knows about agents or models.
 """
+
+import gymnasium as _gymnasium
 
 from .camera import CameraConfig, CameraModel, front_camera, top_camera
 from .env import PhysicsConfig, PickPlaceError, TabletopEnv
 from .grid import grid_overlay, save_grid_overlay
-from .gym_env import TabletopGymEnv
+from .gym_env import ENTRY_POINT, GYM_ENV_ID, TabletopGymEnv
 from .oracle import (
     BEHIND,
     FINE_RELATIONS,
@@ -25,10 +28,14 @@ from .scene import PRESETS, ObjectSpec, SceneError
 from .shapes import COLOURS, SHAPES, UnknownShapeError
 from .snapshot import save_snapshot
 
+if GYM_ENV_ID not in _gymnasium.registry:  # a string entry point: registering imports nothing
+    _gymnasium.register(id=GYM_ENV_ID, entry_point=ENTRY_POINT)
+
 __all__ = [
     "BEHIND",
     "COLOURS",
     "FINE_RELATIONS",
+    "GYM_ENV_ID",
     "IN_FRONT_OF",
     "LEFT_OF",
     "PRESETS",
