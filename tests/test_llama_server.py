@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -37,6 +36,7 @@ from ive.models import (  # noqa: E402
     OpenAIChatModel,
 )
 from ive.scene.graph import Relation, SceneGraph  # noqa: E402
+from ive.testing import free_port  # noqa: E402
 from ive.tools import DEFAULT_TOOLS, parse_skills  # noqa: E402
 from ive.world import Observation  # noqa: E402
 
@@ -64,12 +64,6 @@ def gguf_path() -> Path:
         gemma.assemble(partial, overwrite=True)
         os.replace(partial, target)
     return gemma.assemble()  # verifies the SHA-256 of the existing file
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def wait_until_ready(process: subprocess.Popen, url: str, log: Path) -> None:

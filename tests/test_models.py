@@ -4,17 +4,12 @@ accounting and grammars. No test here reaches beyond 127.0.0.1."""
 from __future__ import annotations
 
 import base64
-import contextlib
 import hashlib
 import io
 import json
 import re
 import sys
-import threading
-import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field, replace
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from dataclasses import dataclass, replace
 
 import pytest
 from PIL import Image
@@ -58,80 +53,10 @@ from ive.models import (
 )
 from ive.models.cache import CACHE_FILENAME
 from ive.models.specs import Backend, backends, build_openai_compatible, register_backend, spec_help
+from ive.testing import Reply, ScriptedChatModel, free_port
 from ive.tools import DEFAULT_TOOLS, parse_skills
 
-# --- a scripted OpenAI-compatible server on loopback ----------------------------------------------
-
-
-def chat_completion_json(text: str, model: str = "test-model", prompt_tokens: int = 11, completion_tokens: int = 3):
-    return {
-        "id": "chatcmpl-test",
-        "object": "chat.completion",
-        "created": 1700000000,
-        "model": model,
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
-        "usage": {
-            "prompt_tokens": prompt_tokens,
-            "completion_tokens": completion_tokens,
-            "total_tokens": prompt_tokens + completion_tokens,
-        },
-    }
-
-
-@dataclass
-class ScriptedServer:
-    """Answers POST /v1/chat/completions with the next scripted reply; repeats the last.
-
-    A reply is ``(status, body)`` or ``(status, body, {"delay": seconds, "headers": {...}})``; a body
-    is JSON-encoded unless it is bytes already.
-    """
-
-    script: list[tuple] = field(default_factory=list)
-    bodies: list[dict] = field(default_factory=list)
-    url: str = ""
-
-    def answer(self, body: dict) -> tuple[int, dict, dict]:
-        self.bodies.append(body)
-        reply = self.script[min(len(self.bodies) - 1, len(self.script) - 1)]
-        return reply[0], reply[1], reply[2] if len(reply) > 2 else {}
-
-
-@pytest.fixture
-def server() -> Iterator[ScriptedServer]:
-    scripted = ScriptedServer()
-
-    class Handler(BaseHTTPRequestHandler):
-        def do_POST(self) -> None:  # noqa: N802 (http.server's name)
-            length = int(self.headers.get("content-length", 0))
-            status, body, options = scripted.answer(json.loads(self.rfile.read(length) or b"{}"))
-            time.sleep(options.get("delay", 0.0))
-            payload = body if isinstance(body, bytes) else json.dumps(body).encode()
-            self.send_response(status)
-            for name, value in options.get("headers", {}).items():
-                self.send_header(name, value)
-            self.send_header("content-type", "application/json")
-            self.send_header("content-length", str(len(payload)))
-            self.end_headers()
-            self.wfile.write(payload)
-
-        def log_message(self, *args: object) -> None:
-            pass
-
-        def handle(self) -> None:
-            with contextlib.suppress(ConnectionError):  # a client that timed out and hung up
-                super().handle()
-
-    httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    httpd.daemon_threads = True
-    thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
-    thread.start()
-    scripted.url = f"http://127.0.0.1:{httpd.server_address[1]}/v1"
-    try:
-        yield scripted
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-        thread.join(timeout=5)
+# --- requests to the shared loopback server (`fake_server`, an ive.testing.FakeOpenAIServer) ------
 
 
 def local_model(url: str, **options) -> OpenAIChatModel:
@@ -154,8 +79,8 @@ def request(text: str = "Propose a novel scene.", module: str = "explorer", **fi
     return ChatRequest(messages=messages, module=module, **fields)
 
 
-ERROR_500 = (500, {"error": {"message": "server overloaded", "type": "server_error"}})
-ERROR_429 = (429, {"error": {"message": "rate limited", "type": "rate_limit"}})
+ERROR_500 = Reply.error(500, "server overloaded", "server_error")
+ERROR_429 = Reply.rate_limited(retry_after=None, message="rate limited")
 
 
 # --- cache keys -----------------------------------------------------------------------------------
@@ -206,10 +131,10 @@ def test_cache_key_changes_with_every_field_but_the_module():
 # --- record / replay ------------------------------------------------------------------------------
 
 
-def test_recorded_calls_replay_to_the_same_completions_with_no_network(server, tmp_path):
-    server.script = [(200, chat_completion_json(f"reply {i}", prompt_tokens=10 + i)) for i in range(3)]
+def test_recorded_calls_replay_to_the_same_completions_with_no_network(fake_server, tmp_path):
+    fake_server.script(*(Reply(f"reply {i}", prompt_tokens=10 + i) for i in range(3)))
     requests = [request(f"step {i}: propose a novel scene") for i in range(3)]
-    recorder = CachedChatModel(local_model(server.url), tmp_path, mode="record")
+    recorder = CachedChatModel(local_model(fake_server.url), tmp_path, mode="record")
     recorded = [recorder.complete(r) for r in requests]
     recorder.close()
     assert [c.text for c in recorded] == ["reply 0", "reply 1", "reply 2"]
@@ -223,32 +148,32 @@ def test_recorded_calls_replay_to_the_same_completions_with_no_network(server, t
     assert [c.usage for c in replayed] == [c.usage for c in recorded]
     assert [c.model for c in replayed] == ["test-model"] * 3
     assert all(c.cached for c in replayed)
-    assert len(server.bodies) == 3  # replay sent nothing
+    assert len(fake_server.bodies) == 3  # replay sent nothing
 
 
-def test_repeated_request_replays_its_recordings_in_order(server, tmp_path):
-    server.script = [(200, chat_completion_json("first")), (200, chat_completion_json("second"))]
+def test_repeated_request_replays_its_recordings_in_order(fake_server, tmp_path):
+    fake_server.script("first", "second")
     same = request("the very same prompt", temperature=0.7)
-    recorder = CachedChatModel(local_model(server.url), tmp_path / "calls.sqlite", mode="record")
+    recorder = CachedChatModel(local_model(fake_server.url), tmp_path / "calls.sqlite", mode="record")
     assert [recorder.complete(same).text for _ in range(2)] == ["first", "second"]
     replayer = from_spec(f"replay:{tmp_path / 'calls.sqlite'}")
     assert [replayer.complete(same).text for _ in range(3)] == ["first", "second", "second"]
 
 
-def test_a_resumed_recording_appends_to_what_was_recorded(server, tmp_path):
+def test_a_resumed_recording_appends_to_what_was_recorded(fake_server, tmp_path):
     same = request("the very same prompt", temperature=0.7)
     for text in ("before the interruption", "after resuming"):  # two sessions on one file, as `--resume` does
-        server.script = [(200, chat_completion_json(text))]
-        with CachedChatModel(local_model(server.url), tmp_path, mode="record") as recorder:
+        fake_server.script(text)
+        with CachedChatModel(local_model(fake_server.url), tmp_path, mode="record") as recorder:
             assert recorder.complete(same).text == text
     with CachedChatModel(None, tmp_path, mode="replay") as replayer:
         assert len(replayer) == 2
         assert [replayer.complete(same).text for _ in range(2)] == ["before the interruption", "after resuming"]
 
 
-def test_replay_miss_names_the_request(server, tmp_path):
-    server.script = [(200, chat_completion_json("ok"))]
-    CachedChatModel(local_model(server.url), tmp_path, mode="record").complete(request("recorded prompt"))
+def test_replay_miss_names_the_request(fake_server, tmp_path):
+    fake_server.script("ok")
+    CachedChatModel(local_model(fake_server.url), tmp_path, mode="record").complete(request("recorded prompt"))
     replayer = CachedChatModel(None, tmp_path, mode="replay")
     unseen = request("Where should the green cup go next, given the history?", module="verifier")
     with pytest.raises(ReplayMissError) as caught:
@@ -266,28 +191,28 @@ def test_replay_of_a_missing_recording_is_a_model_error(tmp_path):
         from_spec(f"replay:{tmp_path / 'nothing.sqlite'}")
 
 
-def test_cache_off_calls_through_and_stores_nothing(server, tmp_path):
-    server.script = [(200, chat_completion_json("live"))]
-    model = CachedChatModel(local_model(server.url), tmp_path / "c.sqlite", mode="off")
+def test_cache_off_calls_through_and_stores_nothing(fake_server, tmp_path):
+    fake_server.script("live")
+    model = CachedChatModel(local_model(fake_server.url), tmp_path / "c.sqlite", mode="off")
     assert model.complete(request()).text == "live"
     assert not (tmp_path / "c.sqlite").exists()
 
 
-def test_a_run_directory_gets_its_cache_file_and_a_sqlite_path_is_the_file(server, tmp_path):
-    server.script = [(200, chat_completion_json("ok"))]
+def test_a_run_directory_gets_its_cache_file_and_a_sqlite_path_is_the_file(fake_server, tmp_path):
+    fake_server.script("ok")
     run_dir = tmp_path / "runs" / "r1"  # does not exist yet: still a directory, never a file named r1
-    with CachedChatModel(local_model(server.url), run_dir, mode="record") as recorder:
+    with CachedChatModel(local_model(fake_server.url), run_dir, mode="record") as recorder:
         recorder.complete(request())
         assert recorder.path == run_dir / CACHE_FILENAME and len(recorder) == 1
     assert (run_dir / CACHE_FILENAME).is_file()
-    with CachedChatModel(local_model(server.url), tmp_path / "calls.sqlite", mode="record") as recorder:
+    with CachedChatModel(local_model(fake_server.url), tmp_path / "calls.sqlite", mode="record") as recorder:
         assert recorder.path == tmp_path / "calls.sqlite"
     assert from_spec(f"replay:{run_dir}").complete(request()).text == "ok"
 
 
-def test_replay_reads_the_recording_and_never_writes_it(server, tmp_path):
-    server.script = [(200, chat_completion_json("ok"))]
-    with CachedChatModel(local_model(server.url), tmp_path, mode="record") as recorder:
+def test_replay_reads_the_recording_and_never_writes_it(fake_server, tmp_path):
+    fake_server.script("ok")
+    with CachedChatModel(local_model(fake_server.url), tmp_path, mode="record") as recorder:
         recorder.complete(request())
     recording = (tmp_path / CACHE_FILENAME).read_bytes()
     with CachedChatModel(None, tmp_path, mode="replay") as replayer:
@@ -307,9 +232,9 @@ def test_replay_of_something_that_is_not_a_recording_says_so(tmp_path):
         CachedChatModel(None, tmp_path, mode="replay-or-record")  # type: ignore[arg-type]
 
 
-def test_a_failed_call_is_not_recorded(server, tmp_path):
-    server.script = [(400, {"error": {"message": "bad request", "type": "invalid_request_error"}})]
-    with CachedChatModel(local_model(server.url), tmp_path, mode="record") as recorder:
+def test_a_failed_call_is_not_recorded(fake_server, tmp_path):
+    fake_server.script(Reply.error(400, "bad request", "invalid_request_error"))
+    with CachedChatModel(local_model(fake_server.url), tmp_path, mode="record") as recorder:
         with pytest.raises(ModelError, match="bad request"):
             recorder.complete(request())
         assert len(recorder) == 0
@@ -318,47 +243,43 @@ def test_a_failed_call_is_not_recorded(server, tmp_path):
 # --- the OpenAI-compatible transport --------------------------------------------------------------
 
 
-def test_transient_server_errors_are_retried_then_answered(server):
-    server.script = [ERROR_500, ERROR_500, (200, chat_completion_json("third time lucky"))]
+def test_transient_server_errors_are_retried_then_answered(fake_server):
+    fake_server.script(ERROR_500, ERROR_500, "third time lucky")
     waits: list[float] = []
-    model = local_model(server.url, max_retries=3, backoff_s=0.5, sleep=waits.append)
+    model = local_model(fake_server.url, max_retries=3, backoff_s=0.5, sleep=waits.append)
     completion = model.complete(request())
     assert completion.text == "third time lucky"
     assert completion.usage == Usage(11, 3)
     assert completion.model == "test-model"
     assert completion.latency_s > 0
     assert completion.finish_reason == "stop"
-    assert len(server.bodies) == 3  # exactly the three requests: the SDK's own retries are off
+    assert len(fake_server.bodies) == 3  # exactly the three requests: the SDK's own retries are off
     assert waits == [0.5, 1.0]
 
 
-def test_rate_limit_that_never_clears_ends_in_model_error_after_bounded_tries(server):
-    server.script = [ERROR_429]
-    model = local_model(server.url, max_retries=2)
+def test_rate_limit_that_never_clears_ends_in_model_error_after_bounded_tries(fake_server):
+    fake_server.script(ERROR_429)
+    model = local_model(fake_server.url, max_retries=2)
     with pytest.raises(ModelError, match=r"after 3 attempts.*HTTP 429"):
         model.complete(request())
-    assert len(server.bodies) == 3
+    assert len(fake_server.bodies) == 3
 
 
-def test_bad_request_is_not_retried(server):
-    server.script = [(400, {"error": {"message": "grammar is invalid", "type": "invalid_request_error"}})]
+def test_bad_request_is_not_retried(fake_server):
+    fake_server.script(Reply.error(400, "grammar is invalid", "invalid_request_error"))
     with pytest.raises(ModelError, match="grammar is invalid"):
-        local_model(server.url, max_retries=3).complete(request())
-    assert len(server.bodies) == 1
+        local_model(fake_server.url, max_retries=3).complete(request())
+    assert len(fake_server.bodies) == 1
 
 
-def test_refused_key_says_what_to_set(server):
-    server.script = [(401, {"error": {"message": "Incorrect API key", "type": "invalid_request_error"}})]
+def test_refused_key_says_what_to_set(fake_server):
+    fake_server.script(Reply.error(401, "Incorrect API key", "invalid_request_error"))
     with pytest.raises(ModelError, match="refused the API key"):
-        local_model(server.url).complete(request())
+        local_model(fake_server.url).complete(request())
 
 
 def test_unreachable_server_is_a_clear_bounded_error():
-    import socket
-
-    with socket.socket() as probe:  # a port nobody listens on
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+    port = free_port()  # a port nobody listens on
     waits: list[float] = []
     model = local_model(f"http://127.0.0.1:{port}/v1", max_retries=2, sleep=waits.append)
     with pytest.raises(ModelError, match=rf"127\.0\.0\.1:{port}/v1 is unreachable after 3 attempts.*start the server"):
@@ -366,48 +287,50 @@ def test_unreachable_server_is_a_clear_bounded_error():
     assert len(waits) == 2
 
 
-def test_a_timeout_is_retried_within_the_bound(server):
-    server.script = [(200, chat_completion_json("too late"), {"delay": 1.0}), (200, chat_completion_json("in time"))]
+def test_a_timeout_is_retried_within_the_bound(fake_server):
+    fake_server.script(Reply("too late", delay_s=1.0), "in time")
     waits: list[float] = []
-    model = local_model(server.url, timeout=0.3, max_retries=1, backoff_s=0.25, sleep=waits.append)
+    model = local_model(fake_server.url, timeout=0.3, max_retries=1, backoff_s=0.25, sleep=waits.append)
     assert model.complete(request()).text == "in time"
-    assert waits == [0.25] and len(server.bodies) == 2
+    assert waits == [0.25] and len(fake_server.bodies) == 2
 
 
-def test_a_timeout_that_persists_is_a_clear_error(server):
-    server.script = [(200, chat_completion_json("too late"), {"delay": 1.0})]
+def test_a_timeout_that_persists_is_a_clear_error(fake_server):
+    fake_server.script(Reply("too late", delay_s=1.0))
     with pytest.raises(ModelError, match=r"timed out after 2 attempts"):
-        local_model(server.url, timeout=0.3, max_retries=1).complete(request())
+        local_model(fake_server.url, timeout=0.3, max_retries=1).complete(request())
 
 
-def test_retry_after_is_honoured_up_to_the_cap(server):
-    server.script = [
-        (*ERROR_429, {"headers": {"retry-after": "0.75"}}),
-        (*ERROR_429, {"headers": {"retry-after": "600"}}),
-        (200, chat_completion_json("ok")),
-    ]
+def test_retry_after_is_honoured_up_to_the_cap(fake_server):
+    fake_server.script(
+        Reply.rate_limited(retry_after="0.75", message="rate limited"),
+        Reply.rate_limited(retry_after="600", message="rate limited"),
+        "ok",
+    )
     waits: list[float] = []
-    local_model(server.url, max_retries=2, backoff_s=0.1, max_backoff_s=2.0, sleep=waits.append).complete(request())
+    local_model(fake_server.url, max_retries=2, backoff_s=0.1, max_backoff_s=2.0, sleep=waits.append).complete(
+        request()
+    )
     assert waits == [0.75, 2.0]
 
 
-def test_a_given_client_has_its_own_retries_switched_off(server):
+def test_a_given_client_has_its_own_retries_switched_off(fake_server):
     import openai
 
-    server.script = [ERROR_500]
-    client = openai.OpenAI(api_key="sk-local", base_url=server.url, max_retries=5)
+    fake_server.script(ERROR_500)
+    client = openai.OpenAI(api_key="sk-local", base_url=fake_server.url, max_retries=5)
     model = OpenAIChatModel("test-model", client=client, max_retries=1, backoff_s=0.0)
     with pytest.raises(ModelError, match="after 2 attempts"):
         model.complete(request())
-    assert len(server.bodies) == 2  # not 2 x 6
+    assert len(fake_server.bodies) == 2  # not 2 x 6
 
 
-def test_openai_base_url_from_the_environment_is_used(monkeypatch, server):
+def test_openai_base_url_from_the_environment_is_used(monkeypatch, fake_server):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
-    monkeypatch.setenv("OPENAI_BASE_URL", server.url)
-    server.script = [(200, chat_completion_json("from the env server"))]
+    monkeypatch.setenv("OPENAI_BASE_URL", fake_server.url)
+    fake_server.script("from the env server")
     model = OpenAIChatModel("test-model", backoff_s=0.0)
-    assert model.base_url == server.url
+    assert model.base_url == fake_server.url
     assert model.complete(request()).text == "from the env server"
 
 
@@ -418,11 +341,11 @@ def test_openai_base_url_from_the_environment_is_used(monkeypatch, server):
         (b'{"object": "list", "data": []}', "returned no choices"),
     ],
 )
-def test_a_reply_that_is_no_chat_completion_is_a_model_error(server, body, complaint):
-    server.script = [(200, body)]
+def test_a_reply_that_is_no_chat_completion_is_a_model_error(fake_server, body, complaint):
+    fake_server.script(Reply(body=body))
     with pytest.raises(ModelError, match=complaint):
-        local_model(server.url, max_retries=3).complete(request())
-    assert len(server.bodies) == 1  # a broken reply is not a transient failure
+        local_model(fake_server.url, max_retries=3).complete(request())
+    assert len(fake_server.bodies) == 1  # a broken reply is not a transient failure
 
 
 def test_requests_are_checked_when_made():
@@ -434,15 +357,16 @@ def test_requests_are_checked_when_made():
         ChatRequest((Message("user", "x"),), max_tokens=0)
 
 
-def test_backends_say_whether_they_apply_grammars(server, tmp_path):
-    assert accepts_grammar(local_model(server.url, grammar="gbnf"))
-    assert not accepts_grammar(local_model(server.url))
-    assert not accepts_grammar(ScriptedModel([]))  # says nothing: taken to ignore grammars
-    server.script = [(200, chat_completion_json("x"))]
-    with CachedChatModel(local_model(server.url, grammar="gbnf"), tmp_path / "g.sqlite", mode="record") as cache:
+def test_backends_say_whether_they_apply_grammars(fake_server, scripted_model, tmp_path):
+    assert accepts_grammar(local_model(fake_server.url, grammar="gbnf"))
+    assert not accepts_grammar(local_model(fake_server.url))
+    assert not accepts_grammar(EchoModel("echo"))  # says nothing: taken to ignore grammars
+    assert not accepts_grammar(scripted_model) and accepts_grammar(ScriptedChatModel(accepts_grammar=True))
+    fake_server.script("x")
+    with CachedChatModel(local_model(fake_server.url, grammar="gbnf"), tmp_path / "g.sqlite", mode="record") as cache:
         assert accepts_grammar(cache)
         cache.complete(request(grammar='root ::= "x"'))
-    with CachedChatModel(local_model(server.url), tmp_path / "plain.sqlite", mode="record") as cache:
+    with CachedChatModel(local_model(fake_server.url), tmp_path / "plain.sqlite", mode="record") as cache:
         cache.complete(request())
     assert accepts_grammar(CachedChatModel(None, tmp_path / "g.sqlite", mode="replay"))  # as recorded
     assert not accepts_grammar(CachedChatModel(None, tmp_path / "plain.sqlite", mode="replay"))
@@ -456,16 +380,16 @@ def test_missing_openai_key_says_what_to_set(monkeypatch):
         from_spec("gpt-4o")
 
 
-def test_local_server_needs_no_key(monkeypatch, server):
+def test_local_server_needs_no_key(monkeypatch, fake_server):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
-    server.script = [(200, chat_completion_json("fine"))]
-    assert local_model(server.url).complete(request()).text == "fine"
+    fake_server.script("fine")
+    assert local_model(fake_server.url).complete(request()).text == "fine"
 
 
-def test_images_go_out_as_base64_png_data_urls_after_the_text(server):
-    server.script = [(200, chat_completion_json("seen"))]
-    local_model(server.url).complete(request("Describe the scene.", temperature=0.25, max_tokens=99))
-    body = server.bodies[0]
+def test_images_go_out_as_base64_png_data_urls_after_the_text(fake_server):
+    fake_server.script("seen")
+    local_model(fake_server.url).complete(request("Describe the scene.", temperature=0.25, max_tokens=99))
+    body = fake_server.bodies[0]
     assert body["model"] == "test-model"
     assert body["temperature"] == 0.25
     assert body["max_tokens"] == 99
@@ -488,22 +412,20 @@ def test_images_go_out_as_base64_png_data_urls_after_the_text(server):
         (None, {}),
     ],
 )
-def test_grammar_is_sent_the_way_the_server_takes_it(server, mode, expected):
-    server.script = [(200, chat_completion_json("x"))]
-    local_model(server.url, grammar=mode).complete(request(grammar='root ::= "x"'))
-    sent = {k: v for k, v in server.bodies[0].items() if k in ("grammar", "structured_outputs", "guided_grammar")}
+def test_grammar_is_sent_the_way_the_server_takes_it(fake_server, mode, expected):
+    fake_server.script("x")
+    local_model(fake_server.url, grammar=mode).complete(request(grammar='root ::= "x"'))
+    sent = {k: v for k, v in fake_server.bodies[0].items() if k in ("grammar", "structured_outputs", "guided_grammar")}
     assert sent == expected
 
 
-def test_known_model_prices_give_a_cost_estimate(server):
+def test_known_model_prices_give_a_cost_estimate(fake_server):
     assert estimate_cost("gpt-4o", Usage(1_000_000, 1_000_000)) == pytest.approx(12.50)
     assert estimate_cost("gpt-4o-mini-2024-07-18", Usage(1_000_000, 0)) == pytest.approx(0.15)
     assert estimate_cost("gpt-4o-2024-08-06", Usage(0, 1000)) == pytest.approx(0.01)
     assert estimate_cost("qwen2.5vl", Usage(10, 10)) is None
-    server.script = [
-        (200, chat_completion_json("x", model="gpt-4o-2024-08-06", prompt_tokens=1000, completion_tokens=100))
-    ]
-    assert local_model(server.url).complete(request()).cost_usd == pytest.approx(0.0035)
+    fake_server.script(Reply("x", model="gpt-4o-2024-08-06", prompt_tokens=1000, completion_tokens=100))
+    assert local_model(fake_server.url).complete(request()).cost_usd == pytest.approx(0.0035)
 
 
 # --- specs ----------------------------------------------------------------------------------------
@@ -691,25 +613,6 @@ def test_a_backend_that_cannot_be_read_is_refused(backend, complaint):
 # --- accounting -----------------------------------------------------------------------------------
 
 
-class ScriptedModel:
-    """A `ChatModel` that answers from a list: the backend behind the accounting tests."""
-
-    def __init__(self, replies: list[str | ModelError], model: str = "gpt-4o") -> None:
-        self.replies = list(replies)
-        self.model = model
-
-    @property
-    def name(self) -> str:
-        return self.model
-
-    def complete(self, request: ChatRequest) -> Completion:
-        reply = self.replies.pop(0)
-        if isinstance(reply, ModelError):
-            raise reply
-        usage = Usage(100, 20)
-        return Completion(reply, self.model, usage, latency_s=0.5, cost_usd=estimate_cost(self.model, usage))
-
-
 def verdict_of(text: str) -> tuple[bool, tuple[str, ...]]:
     if "<start_decision>" not in text:
         raise ReplyParseError("no <start_decision> block")
@@ -722,10 +625,12 @@ def test_every_module_call_becomes_a_store_record_with_totals():
     log.subscribe(lambda record: rows.append(record.to_dict()))
     images = request().messages[1].images
     conversation = Conversation(
-        ScriptedModel(["I think so.", "<start_decision>\nYES\n<end_decision>"]), "verifier", on_call=log
+        ScriptedChatModel(["I think so.", "<start_decision>\nYES\n<end_decision>"], name="gpt-4o"),
+        "verifier",
+        on_call=log,
     )
     assert conversation.ask("Is the plan feasible?", images, verdict_of) is True
-    failing = Conversation(ScriptedModel([ModelError("server down")]), "explorer", on_call=log)
+    failing = Conversation(ScriptedChatModel([ModelError("server down")], name="gpt-4o"), "explorer", on_call=log)
     with pytest.raises(ModuleFailed):
         failing.ask("Propose.", (), verdict_of)
 
@@ -755,10 +660,10 @@ def test_every_module_call_becomes_a_store_record_with_totals():
     assert CallTotals.of(conversation.last_calls) == log.totals("verifier")  # the agent's calls, read directly
 
 
-def test_replayed_calls_are_accounted_as_cached_and_cost_nothing_now(server, tmp_path):
-    server.script = [(200, chat_completion_json("x", model="gpt-4o", prompt_tokens=1000, completion_tokens=10))]
+def test_replayed_calls_are_accounted_as_cached_and_cost_nothing_now(fake_server, tmp_path):
+    fake_server.script(Reply("x", model="gpt-4o", prompt_tokens=1000, completion_tokens=10))
     live = CallLog()
-    with CachedChatModel(local_model(server.url), tmp_path, mode="record") as recorder:
+    with CachedChatModel(local_model(fake_server.url), tmp_path, mode="record") as recorder:
         Conversation(recorder, "describer", on_call=live).ask("Describe.", (), lambda text: (text, ()))
     replayed = CallLog()
     with CachedChatModel(None, tmp_path, mode="replay") as replayer:
@@ -778,7 +683,9 @@ def test_a_subscriber_that_fails_stops_the_call():
 
     log.subscribe(broken_store)
     with pytest.raises(OSError, match="disk full"):
-        Conversation(ScriptedModel(["ok"]), "describer", on_call=log).ask("Describe.", (), lambda t: (t, ()))
+        Conversation(ScriptedChatModel(["ok"], name="gpt-4o"), "describer", on_call=log).ask(
+            "Describe.", (), lambda t: (t, ())
+        )
     assert len(log) == 1 and log.records == ()
 
 

@@ -11,13 +11,8 @@ skills, answered entirely from the cache.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-import socket
-import threading
-from collections.abc import Iterator
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
@@ -25,6 +20,7 @@ import pytest
 from ive.methods import config_for, explore
 from ive.models import CACHE_FILENAME, CachedChatModel, from_spec
 from ive.runs.store import RunStore
+from ive.testing import FakeOpenAIServer, refuses_connections
 
 pytestmark = pytest.mark.slow
 
@@ -70,60 +66,10 @@ def fake_vlm_reply(body: dict, answered: dict[str, int]) -> str:
     raise AssertionError(f"a prompt of no known module: {prompt[:200]!r}")
 
 
-class FakeVLMServer:
-    """A loopback OpenAI-compatible chat server answering with `fake_vlm_reply`; counts requests."""
-
-    def __init__(self) -> None:
-        self.requests = 0
-        self.answered: dict[str, int] = {}
-        outer = self
-
-        class Handler(BaseHTTPRequestHandler):
-            def do_POST(self) -> None:  # noqa: N802 (http.server's name)
-                body = json.loads(self.rfile.read(int(self.headers.get("content-length", 0))))
-                outer.requests += 1
-                text = fake_vlm_reply(body, outer.answered)
-                payload = json.dumps(
-                    {
-                        "id": f"chatcmpl-{outer.requests}",
-                        "object": "chat.completion",
-                        "created": 1700000000,
-                        "model": body["model"],
-                        "choices": [
-                            {"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}
-                        ],
-                        "usage": {"prompt_tokens": 1000, "completion_tokens": 50, "total_tokens": 1050},
-                    }
-                ).encode()
-                self.send_response(200)
-                self.send_header("content-type", "application/json")
-                self.send_header("content-length", str(len(payload)))
-                self.end_headers()
-                self.wfile.write(payload)
-
-            def log_message(self, *args: object) -> None:
-                pass
-
-        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self._httpd.daemon_threads = True
-        self.port = self._httpd.server_address[1]
-        self.url = f"http://127.0.0.1:{self.port}/v1"
-        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
-        self._thread.start()
-
-    def close(self) -> None:
-        self._httpd.shutdown()
-        self._httpd.server_close()
-        self._thread.join(timeout=5)
-
-
-@contextlib.contextmanager
-def fake_vlm() -> Iterator[FakeVLMServer]:
-    server = FakeVLMServer()
-    try:
-        yield server
-    finally:
-        server.close()
+def fake_vlm() -> FakeOpenAIServer:
+    """A loopback OpenAI-compatible server answering with `fake_vlm_reply` (its counts start at zero)."""
+    answered: dict[str, int] = {}
+    return FakeOpenAIServer(lambda body: fake_vlm_reply(body, answered), usage=(1000, 50))
 
 
 def plans_of(run_dir: Path) -> list[dict]:
@@ -137,19 +83,15 @@ def calls_of(run_dir: Path) -> list:
         return list(store.model_calls())
 
 
-def refused_port(port: int) -> bool:
-    with socket.socket() as probe:
-        return probe.connect_ex(("127.0.0.1", port)) != 0
-
-
 @pytest.fixture(scope="module")
 def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, int]:
     run_dir = tmp_path_factory.mktemp("recorded") / "run"
     with fake_vlm() as server:
         config = config_for("ive", steps=4, model=f"openai-compat:fake-vlm@{server.url}", save_frames=False)
         explore(config, run_dir)
-        requests, port = server.requests, server.port
-    assert refused_port(port), "the fake VLM server should be gone before the replay"
+        requests, port = len(server.bodies), server.port
+        assert server.errors == [], "fake_vlm_reply could not answer a request"
+    assert refuses_connections(port), "the fake VLM server should be gone before the replay"
     return run_dir, requests
 
 

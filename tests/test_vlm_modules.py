@@ -1,7 +1,6 @@
 """The VLM-backed Describer, Explorer and Verifier: what they send, re-asking on unusable replies, bounded failure."""
 
 import io
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -24,9 +23,10 @@ from ive.agent import (
     VLMVerifier,
 )
 from ive.agent.loop import ExplorationLoop, LoopConfig
-from ive.models.base import ChatRequest, Completion, ModelError, Usage
+from ive.models.base import ModelError
 from ive.scene import NEAR, STACKED_ON, SceneGraph
 from ive.scene.memory import Memory
+from ive.testing import ScriptedChatModel, StillRobot
 from ive.tools import ARRANGE_TOOL, RELATION_TOOL, ActionTools, Skill, ToolRegistry
 from ive.world import CameraView, Observation
 
@@ -50,22 +50,6 @@ Relations: <yellow block, Stacked On, red round>
 move(yellow block, Stacked On, red round)
 <end_action_sequence>"""
 VERIFIER_REPLY = "<start_decision>\nNO\n<end_decision>\n<start_reason>\nred round is tipped over.\n<end_reason>"
-
-
-@dataclass
-class ScriptedModel:
-    """A `ChatModel` test double: answers each request with the next scripted reply (or raises it)."""
-
-    replies: list
-    requests: list[ChatRequest] = field(default_factory=list)
-    name: str = "scripted"
-
-    def complete(self, request: ChatRequest) -> Completion:
-        self.requests.append(request)
-        reply = self.replies.pop(0)
-        if isinstance(reply, Exception):
-            raise reply
-        return Completion(reply, self.name, Usage(100, 20), latency_s=0.5)
 
 
 def camera(name: str, shade: int) -> CameraView:
@@ -95,8 +79,8 @@ def explorer_context(**kwargs) -> ExplorerContext:
 # --- the modules implement the protocols ------------------------------------------------------------
 
 
-def test_vlm_modules_implement_the_module_protocols():
-    model = ScriptedModel([])
+def test_vlm_modules_implement_the_module_protocols(scripted_model):
+    model = scripted_model
     describer, explorer, verifier = (
         VLMDescriber(model, OBJECTS),
         VLMExplorer(model, OBJECTS),
@@ -110,7 +94,7 @@ def test_vlm_modules_implement_the_module_protocols():
 
 
 def test_describer_sends_the_prompt_and_both_views_as_png():
-    model = ScriptedModel([GRAPH_REPLY])
+    model = ScriptedChatModel([GRAPH_REPLY])
     graph = VLMDescriber(model, OBJECTS).describe(OBSERVATION)
     assert graph == CURRENT
     (request,) = model.requests
@@ -125,7 +109,7 @@ def test_describer_sends_the_prompt_and_both_views_as_png():
 
 def test_describer_records_every_call_for_accounting():
     seen = []
-    model = ScriptedModel([GRAPH_REPLY])
+    model = ScriptedChatModel([GRAPH_REPLY])
     describer = VLMDescriber(model, OBJECTS, on_call=seen.append)
     describer.describe(OBSERVATION)
     (call,) = describer.last_calls
@@ -135,7 +119,7 @@ def test_describer_records_every_call_for_accounting():
 
 
 def test_an_unusable_reply_is_reasked_with_the_parse_error():
-    model = ScriptedModel(["I see some objects on a table.", GRAPH_REPLY])
+    model = ScriptedChatModel(["I see some objects on a table.", GRAPH_REPLY])
     describer = VLMDescriber(model, OBJECTS)
     assert describer.describe(OBSERVATION) == CURRENT
     first, second = describer.last_calls
@@ -149,7 +133,7 @@ def test_an_unusable_reply_is_reasked_with_the_parse_error():
 
 def test_reasking_is_bounded_then_the_step_fails_with_every_attempt_recorded():
     seen = []
-    model = ScriptedModel(["no graph"] * 5)
+    model = ScriptedChatModel(["no graph"] * 5)
     describer = VLMDescriber(model, OBJECTS, max_reasks=2, on_call=seen.append)
     with pytest.raises(ModuleFailed, match="describer: no usable reply in 3 attempts") as failure:
         describer.describe(OBSERVATION)
@@ -160,7 +144,7 @@ def test_reasking_is_bounded_then_the_step_fails_with_every_attempt_recorded():
 
 
 def test_a_model_error_is_a_recorded_failure_not_a_crash():
-    model = ScriptedModel([ModelError("server at 127.0.0.1:8080 is unreachable")])
+    model = ScriptedChatModel([ModelError("server at 127.0.0.1:8080 is unreachable")])
     describer = VLMDescriber(model, OBJECTS)
     with pytest.raises(ModuleFailed, match="unreachable") as failure:
         describer.describe(OBSERVATION)
@@ -170,7 +154,7 @@ def test_a_model_error_is_a_recorded_failure_not_a_crash():
 
 
 def test_last_calls_are_those_of_the_latest_invocation():
-    model = ScriptedModel(["?", GRAPH_REPLY, GRAPH_REPLY])
+    model = ScriptedChatModel(["?", GRAPH_REPLY, GRAPH_REPLY])
     describer = VLMDescriber(model, OBJECTS)
     describer.describe(OBSERVATION)
     assert len(describer.last_calls) == 2
@@ -182,7 +166,7 @@ def test_last_calls_are_those_of_the_latest_invocation():
 
 
 def test_explorer_renders_its_context_into_the_prompt():
-    model = ScriptedModel([EXPLORER_REPLY])
+    model = ScriptedChatModel([EXPLORER_REPLY])
     context = explorer_context(retrieved=[(DESIRED, 1.0)], action_history=[PLAN])
     proposal = VLMExplorer(model, OBJECTS, max_skills=3).propose(context)
     assert proposal.skills == PLAN and proposal.desired == DESIRED
@@ -199,7 +183,7 @@ def test_explorer_renders_its_context_into_the_prompt():
 
 def test_explorer_sends_the_grid_overlay_when_the_tools_use_cells():
     grid = np.zeros((6, 6, 3), np.uint8)
-    model = ScriptedModel([EXPLORER_REPLY])
+    model = ScriptedChatModel([EXPLORER_REPLY])
     VLMExplorer(model, OBJECTS).propose(explorer_context(grid_image=grid))
     images = model.requests[0].messages[0].images
     assert [i.label for i in images] == ["top", "front", "grid"] and decoded(images[2].png).shape == (6, 6, 3)
@@ -213,13 +197,13 @@ def test_explorer_takes_the_grid_overlay_from_a_renderer():
         drawn.append(observation)
         return np.zeros((4, 4, 3), np.uint8)
 
-    model = ScriptedModel([EXPLORER_REPLY])
+    model = ScriptedChatModel([EXPLORER_REPLY])
     VLMExplorer(model, OBJECTS, grid_renderer=renderer).propose(explorer_context())
     assert drawn == [OBSERVATION] and model.requests[0].messages[0].images[-1].label == "grid"
 
 
 def test_explorer_without_cell_tools_sends_no_grid():
-    model = ScriptedModel([EXPLORER_REPLY])
+    model = ScriptedChatModel([EXPLORER_REPLY])
     tools = ToolRegistry((RELATION_TOOL, ARRANGE_TOOL))
     VLMExplorer(model, OBJECTS, tools=tools).propose(explorer_context(grid_image=np.zeros((4, 4, 3), np.uint8)))
     message = model.requests[0].messages[0]
@@ -228,7 +212,7 @@ def test_explorer_without_cell_tools_sends_no_grid():
 
 
 def test_explorer_replans_with_the_verifiers_feedback():
-    model = ScriptedModel([EXPLORER_REPLY])
+    model = ScriptedChatModel([EXPLORER_REPLY])
     rejected = Feedback(
         Proposal(DESIRED, PLAN), Verdict(False, "red round is tipped over.", "arrange(red round) first")
     )
@@ -239,7 +223,7 @@ def test_explorer_replans_with_the_verifiers_feedback():
 
 
 def test_explorer_records_what_it_dropped_from_a_used_reply():
-    model = ScriptedModel(
+    model = ScriptedChatModel(
         [EXPLORER_REPLY.replace("<end_action_sequence>", "move(green star, B3)\n<end_action_sequence>")]
     )
     explorer = VLMExplorer(model, OBJECTS)
@@ -249,7 +233,7 @@ def test_explorer_records_what_it_dropped_from_a_used_reply():
 
 
 def test_explorer_reasks_until_a_skill_is_usable():
-    model = ScriptedModel(
+    model = ScriptedChatModel(
         ["<start_action_sequence>\nmove(obj_a, RELATION, obj_b)\n<end_action_sequence>", EXPLORER_REPLY]
     )
     explorer = VLMExplorer(model, OBJECTS)
@@ -258,7 +242,7 @@ def test_explorer_reasks_until_a_skill_is_usable():
 
 
 def test_explorer_gives_up_after_its_reasks():
-    model = ScriptedModel(["nothing to do"] * 2)
+    model = ScriptedChatModel(["nothing to do"] * 2)
     with pytest.raises(ModuleFailed, match="explorer") as failure:
         VLMExplorer(model, OBJECTS, max_reasks=1).propose(explorer_context())
     assert len(failure.value.calls) == 2
@@ -268,7 +252,7 @@ def test_explorer_gives_up_after_its_reasks():
 
 
 def test_verifier_sees_the_plan_and_the_last_h_transitions():
-    model = ScriptedModel([VERIFIER_REPLY])
+    model = ScriptedChatModel([VERIFIER_REPLY])
     transitions = [Transition(CURRENT, PLAN, DESIRED, f"outcome {i}") for i in range(4)]
     context = VerifierContext(CURRENT, OBSERVATION, Proposal(DESIRED, PLAN), transitions)
     verdict = VLMVerifier(model, OBJECTS, history=2).verify(context)
@@ -285,38 +269,25 @@ def test_verifier_sees_the_plan_and_the_last_h_transitions():
 
 
 def test_verifier_shows_no_desired_graph_when_the_explorer_gave_none():
-    model = ScriptedModel(["<start_decision>YES<end_decision>"])
+    model = ScriptedChatModel(["<start_decision>YES<end_decision>"])
     verdict = VLMVerifier(model, OBJECTS).verify(VerifierContext(CURRENT, OBSERVATION, Proposal(None, PLAN)))
     assert verdict.approved
     assert "## Desired Scene Graph\nNone" in model.requests[0].messages[0].text
 
 
 def test_verifier_reasks_then_fails_boundedly():
-    model = ScriptedModel(["hmm", "hmm"])
+    model = ScriptedChatModel(["hmm", "hmm"])
     with pytest.raises(ModuleFailed, match="verifier: no usable reply in 2 attempts"):
         VLMVerifier(model, OBJECTS, max_reasks=1).verify(VerifierContext(CURRENT, OBSERVATION, Proposal(None, PLAN)))
 
 
 def test_sampling_settings_reach_every_request():
-    model = ScriptedModel(["?", GRAPH_REPLY])
+    model = ScriptedChatModel(["?", GRAPH_REPLY])
     VLMDescriber(model, OBJECTS, temperature=0.7, max_tokens=300, grammar="root ::= x").describe(OBSERVATION)
     assert {(r.temperature, r.max_tokens, r.grammar) for r in model.requests} == {(0.7, 300, "root ::= x")}
 
 
 # --- the modules in the loop ------------------------------------------------------------------------
-
-
-@dataclass
-class StillRobot:
-    """A `Robot` that only observes: enough for a cycle that executes nothing."""
-
-    objects: tuple[str, ...] = tuple(OBJECTS)
-
-    def observe(self) -> Observation:
-        return OBSERVATION
-
-    def pick_place(self, pick_xy, place_xy, rotation=0.0):
-        raise AssertionError("a cycle with budget 0 executes nothing")
 
 
 @pytest.mark.parametrize(
@@ -336,8 +307,8 @@ class StillRobot:
     ids=["verifier-fails", "explorer-fails"],
 )
 def test_the_loop_records_each_call_of_a_failing_module_once(replies, calls, source):
-    model = ScriptedModel(list(replies))
-    robot = StillRobot()
+    model = ScriptedChatModel(list(replies))
+    robot = StillRobot(OBSERVATION)
     loop = ExplorationLoop(
         robot,
         VLMDescriber(model, OBJECTS),
@@ -352,3 +323,4 @@ def test_the_loop_records_each_call_of_a_failing_module_once(replies, calls, sou
     assert not model.replies
     assert [call.request for call in plan.calls] == model.requests
     assert [(call.module, call.attempt) for call in plan.calls] == calls
+    assert robot.picks == []  # a cycle with budget 0 executes nothing
