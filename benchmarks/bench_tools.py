@@ -22,12 +22,12 @@ from collections import Counter
 import numpy as np
 
 from ive.sim.env import TabletopEnv
-from ive.sim.oracle import TABLE, OracleConfig
+from ive.sim.oracle import TABLE
 from ive.tools import RELATIONS, ActionTools, Skill, SkillOutcome
 from ive.world import Workspace
 
 SKILL_TYPES = (*RELATIONS, "grid", "arrange")
-FINE = OracleConfig(level="fine")
+FINE = "direction8"
 INVERSE = {
     "In Front Of": "Behind",
     "Behind": "In Front Of",

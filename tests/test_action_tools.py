@@ -32,7 +32,7 @@ from ive.tools import (  # noqa: E402
 )
 from ive.tools.rotate import footprint_heading  # noqa: E402
 
-FINE = sim.OracleConfig(level="fine")
+FINE = "direction8"
 INVERSE = {"In Front Of": "Behind", "Behind": "In Front Of", "To The Left Of": "To The Right Of"}
 INVERSE |= {v: k for k, v in INVERSE.items()}
 

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import pytest
+
 from ive.scene.graph import NEAR, STACKED_ON, Relation
 from ive.sim.oracle import (
     BEHIND,
     IN_FRONT_OF,
     LEFT_OF,
+    ORACLES,
     RIGHT_OF,
     TABLE,
     Contact,
     ObjectPose,
-    OracleConfig,
+    Oracle,
     evaluation_graph,
 )
 
@@ -44,15 +47,15 @@ def test_objects_side_by_side_on_the_table_are_near_not_stacked():
 def test_near_is_coarse_objects_a_hand_apart_are_unrelated():
     poses = {"a": box(0.5, 0.0, 0.0), "b": box(0.5, 0.07 + 0.05, 0.0)}
     assert evaluation_graph(poses).edges == ()
-    assert evaluation_graph(poses, config=OracleConfig(near_gap=0.06)).edges == (Relation("a", NEAR, "b"),)
+    assert evaluation_graph(poses, oracle=Oracle("wide", near_gap=0.06)).edges == (Relation("a", NEAR, "b"),)
 
 
 def test_the_fine_level_names_directions_as_the_images_show_them():
     poses = {"a": box(0.4, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}  # a nearer the robot: farther from the front camera
-    graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
+    graph = evaluation_graph(poses, oracle="direction8")
     assert graph.edges == (Relation("a", BEHIND, "b"),)
     poses = {"a": box(0.6, 0.0, 0.0), "b": box(0.5, 0.0, 0.0)}
-    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", IN_FRONT_OF, "b"),)
+    assert evaluation_graph(poses, oracle="direction8").edges == (Relation("a", IN_FRONT_OF, "b"),)
 
 
 def test_an_object_on_a_thin_floor_is_stacked_but_one_leaning_from_the_table_is_not():
@@ -67,7 +70,29 @@ def test_an_object_on_a_thin_floor_is_stacked_but_one_leaning_from_the_table_is_
 
 def test_the_fine_level_uses_y_for_left_and_right_and_drops_far_pairs():
     poses = {"a": box(0.5, -0.1, 0.0), "b": box(0.5, 0.0, 0.0), "c": box(0.5, 0.3, 0.0)}
-    graph = evaluation_graph(poses, config=OracleConfig(level="fine"))
+    graph = evaluation_graph(poses, oracle="direction8")
     assert graph.edges == (Relation("a", LEFT_OF, "b"),)
     poses = {"a": box(0.5, 0.1, 0.0), "b": box(0.5, 0.0, 0.0)}
-    assert evaluation_graph(poses, config=OracleConfig(level="fine")).edges == (Relation("a", RIGHT_OF, "b"),)
+    assert evaluation_graph(poses, oracle="direction8").edges == (Relation("a", RIGHT_OF, "b"),)
+
+
+def test_each_named_oracle_quantizes_one_scene_its_own_way():
+    a, b = box(0.5, 0.0, 0.0), box(0.5, 0.1, 0.0)  # 3 cm apart along y: b to the right of a
+    poses = {"a": a, "b": b}
+    graphs = {name: evaluation_graph(poses, oracle=name) for name in ORACLES}
+    assert graphs["coarse"].edges == ()
+    assert graphs["near4"].edges == (Relation("a", NEAR, "b"),)
+    assert graphs["near8"].edges == (Relation("a", NEAR, "b"),)
+    assert graphs["direction"].edges == (Relation("a", LEFT_OF, "b"),)
+    assert graphs["fine"].edges == (Relation("a", "To The Left Of (< 4 cm)", "b"),)
+    far = {"a": a, "b": box(0.5, 0.2, 0.0)}  # 13 cm apart
+    assert evaluation_graph(far, oracle="fine").edges == (Relation("a", "To The Left Of (< 16 cm)", "b"),)
+    assert evaluation_graph(far, oracle="near8").edges == ()
+    stacked = {"a": box(0.5, 0.0, 0.07), "b": box(0.5, 0.0, 0.0)}
+    for name in ORACLES:  # one definition of support for all
+        assert evaluation_graph(stacked, [touching("a", "b")], oracle=name).edges == (Relation("a", STACKED_ON, "b"),)
+
+
+def test_an_unknown_oracle_is_named_with_the_known_ones():
+    with pytest.raises(ValueError, match="unknown oracle 'finest'; expected one of coarse, near4"):
+        evaluation_graph({"a": box(0.5, 0.0, 0.0)}, oracle="finest")

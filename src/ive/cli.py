@@ -82,7 +82,9 @@ def explore(
         typer.Option(help="Replans after a Verifier NO before falling back (default: 2 with a model, 10 offline)."),
     ] = None,
     episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
-    oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
+    oracle: Annotated[
+        str, typer.Option(help="Evaluation oracle: coarse (default), near4, near8, direction, fine, direction8.")
+    ] = "coarse",
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,
     pretrain_steps: Annotated[
         int | None, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
@@ -248,7 +250,9 @@ def compare(
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction (for reports).")] = False,
     episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (preset 'none'), 3-8.")] = 5,
-    oracle: Annotated[str, typer.Option(help="Evaluation oracle level: coarse or fine.")] = "coarse",
+    oracle: Annotated[
+        str, typer.Option(help="Evaluation oracle: coarse (default), near4, near8, direction, fine, direction8.")
+    ] = "coarse",
     pretrain_steps: Annotated[
         int, typer.Option(help="RL baselines only: reward-free training steps before the recorded budget.")
     ] = 0,

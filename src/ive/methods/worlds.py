@@ -60,21 +60,21 @@ def make_world(config: WorldConfig, seed: int) -> GroundTruth:
 
 
 def _check_tabletop(config: WorldConfig) -> None:
-    from ive.sim.oracle import ORACLE_LEVELS
+    from ive.sim.oracle import ORACLES
     from ive.sim.scene import MAX_OBJECTS, MIN_OBJECTS, PRESETS
 
     if config.preset is not None and config.preset not in PRESETS:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)} or none; got {config.preset!r}")
     if config.preset is None and not MIN_OBJECTS <= config.n_objects <= MAX_OBJECTS:
         raise ConfigError(f"n_objects must be between {MIN_OBJECTS} and {MAX_OBJECTS}, got {config.n_objects}")
-    if config.oracle not in ORACLE_LEVELS:
-        raise ConfigError(f"oracle must be one of {', '.join(ORACLE_LEVELS)}; got {config.oracle!r}")
+    if config.oracle not in ORACLES:
+        raise ConfigError(f"oracle must be one of {', '.join(ORACLES)}; got {config.oracle!r}")
 
 
 def _build_tabletop(config: WorldConfig, seed: int) -> GroundTruth:
     """The tabletop. Without a preset the objects are drawn once from the run seed, so every episode
     re-lays the same objects (the agent's memory and the metrics are over one object set)."""
-    from ive.sim import OracleConfig, TabletopEnv
+    from ive.sim import TabletopEnv
     from ive.sim.scene import choose_objects
 
     objects = None if config.preset else choose_objects(np.random.default_rng(seed), config.n_objects)
@@ -82,7 +82,7 @@ def _build_tabletop(config: WorldConfig, seed: int) -> GroundTruth:
         preset=config.preset,
         objects=objects,
         seed=episode_seed(seed, 0),
-        oracle=OracleConfig(level=config.oracle),
+        oracle=config.oracle,
     )
 
 

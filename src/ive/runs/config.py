@@ -245,6 +245,8 @@ def from_flat(record: dict[str, Any]) -> dict[str, Any]:
     agent = record.get("agent", "ive")
     nested: dict[str, Any] = {k: record[k] for k in _FLAT_RUN if k in record}
     nested["world"] = {new: record[old] for old, new in _FLAT_WORLD.items() if old in record}
+    if nested["world"].get("oracle") == "fine":
+        nested["world"]["oracle"] = "direction8"  # what the fine level was when flat configs were written
     if agent in ("sac-rnd", "sac-re3"):
         nested["agent"] = {"type": "rl", "algorithm": agent.removeprefix("sac-")}
         if "pretrain_steps" in record:

@@ -47,7 +47,16 @@ from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation,
 from ._bullet import pybullet as p
 from .bodies import ShapeCache, create_object, create_table, set_asleep
 from .camera import CameraConfig, CameraModel, front_camera, top_camera
-from .oracle import CONTACT_TOLERANCE, TABLE, Contact, ObjectPose, OracleConfig, evaluation_graph
+from .oracle import (
+    CONTACT_TOLERANCE,
+    DEFAULT_ORACLE,
+    TABLE,
+    Contact,
+    ObjectPose,
+    Oracle,
+    evaluation_graph,
+    oracle_named,
+)
 from .scene import ObjectSpec, PlacedObject, SceneError, choose_objects, place_objects, preset_objects
 from .shapes import shape_geometry
 
@@ -97,7 +106,6 @@ class PhysicsConfig:
 
 
 DEFAULT_PHYSICS = PhysicsConfig()
-DEFAULT_ORACLE = OracleConfig()
 
 
 class PickPlaceError(ValueError):
@@ -123,7 +131,7 @@ class TabletopEnv:
         image_size: (height, width) of both cameras (default VimaBench's 128 x 256).
         cameras: explicit camera configurations instead of the default top and front ones.
         physics: physics and primitive settings.
-        oracle: thresholds of the evaluation oracle.
+        oracle: the evaluation oracle (a name of `ive.sim.oracle.ORACLES`, or an `Oracle`).
         workspace: the tabletop region (VimaBench's bounds by default).
 
     Use: `observe()` for camera views, `pick_place(pick_xy, place_xy, rotation)` to act, and for
@@ -142,7 +150,7 @@ class TabletopEnv:
         image_size: tuple[int, int] = (128, 256),
         cameras: Sequence[CameraConfig] | None = None,
         physics: PhysicsConfig = DEFAULT_PHYSICS,
-        oracle: OracleConfig = DEFAULT_ORACLE,
+        oracle: str | Oracle = DEFAULT_ORACLE,
         workspace: Workspace = DEFAULT_WORKSPACE,
     ) -> None:
         self._fixed_objects = tuple(objects) if objects is not None else (preset_objects(preset) if preset else None)
@@ -155,7 +163,7 @@ class TabletopEnv:
         configs = cameras if cameras is not None else (top_camera(height, width), front_camera(height, width))
         self._cameras = tuple(CameraModel.from_config(c, workspace) for c in configs)
         self.physics = physics
-        self.oracle = oracle
+        self.oracle = oracle_named(oracle)
         self.workspace = workspace
         self._client = p.connect(p.DIRECT)
         self._seeds = np.random.default_rng(seed)
@@ -334,9 +342,10 @@ class TabletopEnv:
                     found.append(Contact(name_a, name_b, tuple(closest[6]), tuple(closest[7])))
         return found
 
-    def evaluation_graph(self, config: OracleConfig | None = None) -> SceneGraph:
-        """The evaluation scene graph from ground truth (`ive.sim.oracle`); never show it to the agent."""
-        return evaluation_graph(self.object_poses(), self.contacts(), config or self.oracle)
+    def evaluation_graph(self, oracle: str | Oracle | None = None) -> SceneGraph:
+        """The evaluation scene graph from ground truth under `oracle` (default: the env's; `ive.sim.oracle`);
+        never show it to the agent."""
+        return evaluation_graph(self.object_poses(), self.contacts(), oracle or self.oracle)
 
     # --- internals --------------------------------------------------------------------------
 

@@ -1,32 +1,39 @@
-"""Ground truth and the evaluation oracle: the scene graph that exploration metrics are computed on.
+"""Ground truth and the evaluation oracles: the scene graphs that exploration metrics are computed on.
 
-The oracle reads ground-truth poses, extents and contacts, deliberately not the images the agent's
-Scene Describer sees (the paper, Appendix A: the evaluation graph is independent of the agent). It
-is never shown to the agent. This module is pure Python over records; it knows nothing of PyBullet.
+An oracle reads ground-truth poses, extents and contacts, deliberately not the images the agent's
+Scene Describer sees (the paper, Appendix A: the evaluation graph is independent of the agent, "a
+heuristic based on ground-truth object positions, encoding relative distances and spatial
+relationships"). It is never shown to the agent, and no agent reads its thresholds. This module is
+pure Python over records; it knows nothing of PyBullet.
 
-Definitions (default, ``level="coarse"``):
+Every oracle shares one definition of support:
 
 - ``<a, Stacked On, b>`` when a and b touch (a ground-truth contact: the simulator reports pairs whose
   surfaces are within `CONTACT_TOLERANCE` = 5 mm) and a is supported from below by b: a's lowest
-  point is at least `stack_min_lift` = 5 mm above b's lowest point and a's centre is above b's
-  centre. An object inside a bowl or the pan (floors 10 and 8 mm thick) is Stacked On it; two
-  objects leaning side by side on the table are not.
-- ``<a, Near, b>`` when the horizontal (xy) gap between their axis-aligned extents is below
-  `near_gap` = 2 cm and neither is Stacked On the other. Only xy counts, as in the top view the
-  agent's describer reads: objects of one tower are Near each other whatever their heights.
+  point is at least `Oracle.stack_min_lift` = 5 mm above b's lowest point and a's centre is above
+  b's centre. An object inside a bowl or the pan is Stacked On it; two objects leaning side by side
+  on the table are not.
 
-How coarse that is, measured with the random tool selector (``ive explore --agent random``, the
-``vima5`` preset, 400 interactions, seeds 0 and 1; graphs recomputed from the same poses and
-contacts): 134 and 132 unique graphs with `near_gap` = 4 cm, 75 and 77 with 2 cm, 41 and 42 with
-1 cm, 18 and 20 from Stacked On alone (the fine level: 264 and 223). The paper's random tool
-selector found about 72, so Near drives the count, and the default 2 cm is the setting that
-reproduces the paper's figure (seeds 0-2 gave 72, 83 and 73 in a second measurement); it was
-chosen against the random baseline only, before any agent was compared on it.
+and differs in how it quantizes the rest, on the horizontal (xy) gap between two objects'
+axis-aligned extents and the direction of their larger centre offset (`ive.world.DIRECTIONS`, as the
+images show it: "a To The Left Of b" has a to the left in both views, "a In Front Of b" nearer the
+front camera). Pairs in one stack relate only by Stacked On. `ORACLES` names them:
 
-``level="fine"`` keeps Stacked On and replaces Near by a direction for every pair closer than
-`fine_gap` = 8 cm (the paper's relation offset), from the larger centre offset, as the images show
-it (`ive.world.DIRECTIONS`): "a To The Left Of b" has a to the left of b in both views (smaller y),
-"a In Front Of b" has a nearer the front camera (larger x).
+=============  ===============================================================================
+name           relations besides Stacked On
+=============  ===============================================================================
+``coarse``     ``Near`` when the gap is under 2 cm (the default; the paper's Stacked On / Near)
+``near4``      ``Near`` under 4 cm
+``near8``      ``Near`` under 8 cm (the action tools' placement offset)
+``direction``  the direction (In Front Of, Behind, To The Left Of, To The Right Of) under 4 cm
+``fine``       the direction and a distance class, ``(< 4 cm)``, ``(< 8 cm)`` or ``(< 16 cm)``:
+               e.g. ``To The Left Of (< 8 cm)``; nothing beyond 16 cm
+``direction8`` the direction under 8 cm (what runs recorded as ``fine`` before these oracles)
+=============  ===============================================================================
+
+How the thresholds change the counts is measured in BENCHMARKS.md (`benchmarks/bench_explore.py`
+prints unique graphs per method under every oracle); the default 2 cm was chosen, against the
+random tool selector only, so that it finds about the paper's 72 unique graphs.
 """
 
 from __future__ import annotations
@@ -34,17 +41,15 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Literal
 
 from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.scene.graph import TO_THE_LEFT_OF as LEFT_OF
 from ive.scene.graph import TO_THE_RIGHT_OF as RIGHT_OF
 from ive.world import DIRECTIONS, ObjectPose
 
-FINE_RELATIONS = RelationVocabulary(
-    names=(STACKED_ON, NEAR, IN_FRONT_OF, BEHIND, LEFT_OF, RIGHT_OF), symmetric=frozenset({NEAR})
-)
-"""The fine level's vocabulary: Stacked On, Near and the four directions of the paper's action tools."""
+TABLE = "table"
+CONTACT_TOLERANCE = 0.005
+"""Surfaces closer than this (m) count as touching in the ground-truth contacts."""
 
 
 @dataclass(frozen=True)
@@ -57,69 +62,132 @@ class Contact:
     normal_on_b: tuple[float, float, float]
 
 
-TABLE = "table"
-CONTACT_TOLERANCE = 0.005
-"""Surfaces closer than this (m) count as touching in the ground-truth contacts."""
-
-
-ORACLE_LEVELS = ("coarse", "fine")
-"""The oracle's relation sets: ``coarse`` (Stacked On, Near) and ``fine`` (Stacked On and directions)."""
-
-
 @dataclass(frozen=True)
-class OracleConfig:
-    """Thresholds of the evaluation oracle (metres); see the module docstring for their meaning."""
+class Oracle:
+    """One evaluation oracle: how it quantizes a pair of objects that is not one stack (metres).
 
-    level: Literal["coarse", "fine"] = "coarse"
-    near_gap: float = 0.02
-    fine_gap: float = 0.08
+    Attributes:
+        name: what configs, `ive runs evaluate --oracle` and comparison tables call it.
+        near_gap: ``Near`` below this gap (None: no Near).
+        direction_gap: a direction below this gap (None: no directions).
+        distance_classes: with directions, the class boundaries appended to the direction's name.
+        stack_min_lift: how far (m) a supported object's bottom is above its support's.
+    """
+
+    name: str
+    near_gap: float | None = None
+    direction_gap: float | None = None
+    distance_classes: tuple[float, ...] = ()
     stack_min_lift: float = 0.005
 
     def __post_init__(self) -> None:
-        if self.level not in ORACLE_LEVELS:
-            raise ValueError(f"oracle level must be 'coarse' or 'fine', got {self.level!r}")
+        if (self.near_gap is None) == (self.direction_gap is None):
+            raise ValueError(f"oracle {self.name!r}: set exactly one of near_gap and direction_gap")
+        if self.distance_classes and (self.direction_gap is None or self.direction_gap != self.distance_classes[-1]):
+            raise ValueError(f"oracle {self.name!r}: distance classes need directions up to the last class")
+
+    @property
+    def vocabulary(self) -> RelationVocabulary:
+        """The relation names this oracle's graphs use."""
+        if self.near_gap is not None:
+            return RelationVocabulary()
+        if not self.distance_classes:
+            return DIRECTION_RELATIONS
+        names = [f"{d} {_class_label(c)}" for d in DIRECTIONS for c in self.distance_classes]
+        return RelationVocabulary(names=(STACKED_ON, *names), symmetric=frozenset())
+
+    def relation(self, a: str, pa: ObjectPose, b: str, pb: ObjectPose, touching: bool) -> Relation | None:
+        """The relation between a and b, if any (at most one per pair)."""
+        if touching and _supported_by(pa, pb, self.stack_min_lift):
+            return Relation(a, STACKED_ON, b)
+        if touching and _supported_by(pb, pa, self.stack_min_lift):
+            return Relation(b, STACKED_ON, a)
+        gap = _gap_xy(pa, pb)
+        if self.near_gap is not None:
+            return Relation(a, NEAR, b) if gap < self.near_gap else None
+        assert self.direction_gap is not None
+        if gap >= self.direction_gap:
+            return None
+        direction = _direction(pa, pb)
+        if not self.distance_classes:
+            return Relation(a, direction, b)
+        limit = next(c for c in self.distance_classes if gap < c)
+        return Relation(a, f"{direction} {_class_label(limit)}", b)
+
+
+def _class_label(limit: float) -> str:
+    return f"(< {limit * 100:g} cm)"
+
+
+DIRECTION_RELATIONS = RelationVocabulary(
+    names=(STACKED_ON, NEAR, IN_FRONT_OF, BEHIND, LEFT_OF, RIGHT_OF), symmetric=frozenset({NEAR})
+)
+"""Stacked On, Near and the four directions of the paper's action tools."""
+
+FINE_RELATIONS = DIRECTION_RELATIONS
+"""The vocabulary of the direction oracles (an older name)."""
+
+ORACLES: dict[str, Oracle] = {
+    oracle.name: oracle
+    for oracle in (
+        Oracle("coarse", near_gap=0.02),
+        Oracle("near4", near_gap=0.04),
+        Oracle("near8", near_gap=0.08),
+        Oracle("direction", direction_gap=0.04),
+        Oracle("fine", direction_gap=0.16, distance_classes=(0.04, 0.08, 0.16)),
+        Oracle("direction8", direction_gap=0.08),
+    )
+}
+"""The named oracles (see the module docstring); ``coarse`` is the default."""
+
+DEFAULT_ORACLE = "coarse"
+
+
+def oracle_named(name: str | Oracle) -> Oracle:
+    """The oracle called `name` (an `Oracle` passes through); ValueError naming the known ones otherwise."""
+    if isinstance(name, Oracle):
+        return name
+    try:
+        return ORACLES[name]
+    except KeyError:
+        raise ValueError(f"unknown oracle {name!r}; expected one of {', '.join(ORACLES)}") from None
 
 
 def evaluation_graph(
-    poses: Mapping[str, ObjectPose], contacts: Iterable[Contact] = (), config: OracleConfig = OracleConfig()
+    poses: Mapping[str, ObjectPose], contacts: Iterable[Contact] = (), oracle: str | Oracle = DEFAULT_ORACLE
 ) -> SceneGraph:
-    """The evaluation scene graph of a scene from ground truth (cost O(n^2) in the number of objects)."""
+    """The evaluation scene graph of a scene from ground truth under `oracle` (cost O(n^2) in objects)."""
+    chosen = oracle_named(oracle)
     touching = {frozenset((c.a, c.b)) for c in contacts if TABLE not in (c.a, c.b)}
     names = sorted(poses)
     edges: list[Relation] = []
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
-            edge = _relation(a, poses[a], b, poses[b], frozenset((a, b)) in touching, config)
+            edge = chosen.relation(a, poses[a], b, poses[b], frozenset((a, b)) in touching)
             if edge is not None:
                 edges.append(edge)
-    vocabulary = FINE_RELATIONS if config.level == "fine" else RelationVocabulary()
-    return SceneGraph(names, edges, vocabulary)
+    return SceneGraph(names, edges, chosen.vocabulary)
 
 
-def _relation(a: str, pa: ObjectPose, b: str, pb: ObjectPose, touching: bool, config: OracleConfig) -> Relation | None:
-    if touching and _supported_by(pa, pb, config):
-        return Relation(a, STACKED_ON, b)
-    if touching and _supported_by(pb, pa, config):
-        return Relation(b, STACKED_ON, a)
-    gap = _gap_xy(pa, pb)
-    if config.level == "coarse":
-        return Relation(a, NEAR, b) if gap < config.near_gap else None
-    if gap >= config.fine_gap:
-        return None
-    return _direction(a, pa, b, pb)
+def evaluation_graphs(
+    poses: Mapping[str, ObjectPose], contacts: Iterable[Contact] = (), oracles: Iterable[str] = ORACLES
+) -> dict[str, SceneGraph]:
+    """The evaluation graph under each of `oracles`, by name, from one set of poses and contacts."""
+    contacts = list(contacts)
+    return {name: evaluation_graph(poses, contacts, name) for name in oracles}
 
 
-def _supported_by(top: ObjectPose, bottom: ObjectPose, config: OracleConfig) -> bool:
-    lifted = top.extent_min[2] >= bottom.extent_min[2] + config.stack_min_lift
+def _supported_by(top: ObjectPose, bottom: ObjectPose, min_lift: float) -> bool:
+    lifted = top.extent_min[2] >= bottom.extent_min[2] + min_lift
     return lifted and top.position[2] > bottom.position[2]
 
 
-def _direction(a: str, pa: ObjectPose, b: str, pb: ObjectPose) -> Relation:
+def _direction(pa: ObjectPose, pb: ObjectPose) -> str:
     """a's direction from b along the axis of their larger centre offset (`ive.world.DIRECTIONS`)."""
     offset = (pa.position[0] - pb.position[0], pa.position[1] - pb.position[1])
     axis = 0 if abs(offset[0]) >= abs(offset[1]) else 1
     sign = 1 if offset[axis] > 0 else -1
-    return Relation(a, _DIRECTION_OF[(axis, sign)], b)
+    return _DIRECTION_OF[(axis, sign)]
 
 
 _DIRECTION_OF = {way: relation for relation, way in DIRECTIONS.items()}
