@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ive.scene.graph import NEAR, STACKED_ON, Relation
+from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.sim.oracle import (
     BEHIND,
     IN_FRONT_OF,
@@ -84,10 +84,12 @@ def test_each_named_oracle_quantizes_one_scene_its_own_way():
     assert graphs["near4"].edges == (Relation("a", NEAR, "b"),)
     assert graphs["near8"].edges == (Relation("a", NEAR, "b"),)
     assert graphs["direction"].edges == (Relation("a", LEFT_OF, "b"),)
-    assert graphs["fine"].edges == (Relation("a", "To The Left Of (< 4 cm)", "b"),)
+    assert graphs["fine"].edges == (Relation("a", "To The Left Of (within 4 cm)", "b"),)
     far = {"a": a, "b": box(0.5, 0.2, 0.0)}  # 13 cm apart
-    assert evaluation_graph(far, oracle="fine").edges == (Relation("a", "To The Left Of (< 16 cm)", "b"),)
+    assert evaluation_graph(far, oracle="fine").edges == (Relation("a", "To The Left Of (within 16 cm)", "b"),)
     assert evaluation_graph(far, oracle="near8").edges == ()
+    for name in ORACLES:  # every oracle's graphs read back from the text format
+        assert SceneGraph.parse(graphs[name].to_text(), relations=graphs[name].relations) == graphs[name]
     stacked = {"a": box(0.5, 0.0, 0.07), "b": box(0.5, 0.0, 0.0)}
     for name in ORACLES:  # one definition of support for all
         assert evaluation_graph(stacked, [touching("a", "b")], oracle=name).edges == (Relation("a", STACKED_ON, "b"),)

@@ -375,6 +375,52 @@ def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory wri
             typer.echo(json.dumps(record))
 
 
+@runs_app.command("evaluate")
+def runs_evaluate(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore` (finished or not).")],
+    oracle: Annotated[
+        list[str] | None,
+        typer.Option(help="Oracle to evaluate under (repeat it; default: every one of ive.sim.oracle.ORACLES)."),
+    ] = None,
+    empowerment_states: Annotated[
+        int, typer.Option(help="Visited states to estimate sampled empowerment from (0 skips it).")
+    ] = 16,
+    empowerment_skills: Annotated[int, typer.Option(help="Skills executed from each sampled state.")] = 12,
+) -> None:
+    """Recompute a run's metrics under other evaluation oracles, and its sampled empowerment, from its logged poses.
+
+    Nothing is rerun: each logged state is put back in a world of the run's kind. The results go into
+    the run's metrics.json (keys "oracles" and "empowerment_sampled") and are printed as a table.
+    """
+    from ive.methods.evaluate import EvaluationError, evaluate
+    from ive.runs.config import ConfigError
+    from ive.runs.store import RunStoreError
+
+    if empowerment_states < 0 or empowerment_skills < 1:
+        _fail("--empowerment-states must be at least 0 and --empowerment-skills at least 1")
+    try:
+        result = evaluate(
+            run_dir, oracle or None, empowerment_states=empowerment_states, empowerment_skills=empowerment_skills
+        )
+    except (EvaluationError, ConfigError, RunStoreError, ValueError) as error:
+        _fail(str(error))
+    sampled = result.get("empowerment_sampled", {}).get("by_oracle", {})
+    typer.echo("| oracle | unique scene graphs | entropy (nats) | empowerment, count-based | empowerment, sampled |")
+    typer.echo("|---|---:|---:|---:|---:|")
+    for name, metrics in result["oracles"].items():
+        count = metrics["empowerment"]
+        cells = [
+            str(metrics["unique_scene_graphs"]),
+            f"{metrics['state_entropy']:.3f}",
+            "-" if count is None else f"{count:.3f}",
+            "-" if sampled.get(name) is None else f"{sampled[name]:.3f}",
+        ]
+        typer.echo(f"| {name} | " + " | ".join(cells) + " |")
+    if sampled:
+        done = result["empowerment_sampled"]
+        typer.echo(f"sampled empowerment: {done['states']} states x {done['skills_per_state']} skills each")
+
+
 @sim_app.command("snapshot")
 def sim_snapshot(
     out: Annotated[Path, typer.Option(help="Directory for the PNG files.")] = Path("snapshot"),

@@ -48,7 +48,7 @@ from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, StepRecord
 from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics
-from ive.scene.graph import SceneGraph, SceneGraphError
+from ive.scene.graph import SceneGraphError, parse_recorded
 
 REPORT_FILE = "report.html"
 THUMBNAIL_WIDTH = 192
@@ -529,8 +529,8 @@ def _graph_change(before: str, after: str) -> str:
     if not after:
         return '<p class="muted">(none)</p>'
     try:
-        old = set(SceneGraph.parse(before).edges) if before else set()
-        new = set(SceneGraph.parse(after).edges)
+        old = set(parse_recorded(before).edges) if before else set()
+        new = set(parse_recorded(after).edges)
     except SceneGraphError:
         return _pre(after)
     changes = [f'<div class="added">+ {_e(r)}</div>' for r in sorted(new - old)]

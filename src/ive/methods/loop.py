@@ -33,7 +33,7 @@ from ive.models.base import ChatModel
 from ive.runs.config import AgentConfig, ConfigError, check_count, check_number, register_agent_config
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
 from ive.runs.store import CallRecord, CycleRecord
-from ive.scene.graph import SceneGraph
+from ive.scene.graph import parse_recorded
 from ive.scene.memory import Memory
 from ive.tools import PAPER_TOOLS, ActionTools, SkillOutcome, ToolBox, known_tools, tool_box
 from ive.world import GroundTruth, Workspace
@@ -300,7 +300,7 @@ class LoopSession:
         steps = list(self.store.steps())
         for episode in self.store.episodes():
             if episode.agent_graph and (not steps or episode.first_step <= steps[-1].step):
-                self.loop.remember_start(SceneGraph.parse(episode.agent_graph, objects=objects))
+                self.loop.remember_start(parse_recorded(episode.agent_graph, objects))
         for step in steps:
             parsed = tools.parse(step.skill, objects)
             if not parsed.skills:
@@ -309,8 +309,8 @@ class LoopSession:
                     f"cannot resume: step {step.step}'s skill {step.skill!r} does not read with the run's tools "
                     f"({problem}); is the plugin that registers its tool imported?"
                 )
-            before = SceneGraph.parse(step.agent_before, objects=objects)
-            after = SceneGraph.parse(step.agent_graph, objects=objects)
+            before = parse_recorded(step.agent_before, objects)
+            after = parse_recorded(step.agent_graph, objects)
             self.loop.learn(before, parsed.skills[0], after, step.succeeded, step.outcome.get("message", ""))
         for cycle in list(self.store.cycles())[-self.agent.history :]:
             executed = tools.parse("\n".join(cycle.record.get("executed", [])), objects)

@@ -16,7 +16,7 @@ from typing import Any
 from ive.metrics import Step, state_entropy, summarize, visited_states
 from ive.runs.config import ExploreConfig
 from ive.runs.store import CycleRecord, EpisodeRecord, RunStore, StepRecord
-from ive.scene.graph import SceneGraph
+from ive.scene.graph import SceneGraph, parse_recorded
 
 METRICS_FILE = "metrics.json"
 """The run's metrics, in its run directory (`write_metrics`, `read_metrics`)."""
@@ -24,11 +24,11 @@ METRICS_FILE = "metrics.json"
 
 def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Step]:
     """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
-    starts = {e.episode: SceneGraph.parse(e.eval_graph) for e in episodes}
+    starts = {e.episode: parse_recorded(e.eval_graph) for e in episodes}
     interactions = []
     previous: tuple[int, SceneGraph] | None = None
     for step in steps:
-        after = SceneGraph.parse(step.eval_graph)
+        after = parse_recorded(step.eval_graph)
         before = previous[1] if previous is not None and previous[0] == step.episode else starts[step.episode]
         interactions.append(Step(before, step.action_key, after, step.episode))
         previous = (step.episode, after)

@@ -13,6 +13,7 @@ from .graph import (
     SceneGraph,
     SceneGraphError,
     SceneGraphParseError,
+    parse_recorded,
 )
 from .memory import Memory, MemoryStoreError, Retrieved, TransitionRecord
 
@@ -30,4 +31,5 @@ __all__ = [
     "Retrieved",
     "TransitionRecord",
     "edit_distance",
+    "parse_recorded",
 ]

@@ -244,6 +244,17 @@ class SceneGraph:
         return _Parser(objects, relations).parse(text)
 
 
+def parse_recorded(text: str, objects: Iterable[str] | None = None) -> SceneGraph:
+    """A graph as a run recorded it (`SceneGraph.to_text`), whatever relation names it uses (an oracle's
+    or an agent's own vocabulary): the vocabulary is read from the text, ``Near`` symmetric as always."""
+    names = dict.fromkeys([STACKED_ON, NEAR])
+    for fragment in _TRIPLE.findall(text):
+        parts = [p.strip() for p in fragment.split(",")]
+        if len(parts) == 3 and parts[1]:
+            names[parts[1]] = None
+    return SceneGraph.parse(text, objects, RelationVocabulary(tuple(names), frozenset({NEAR})))
+
+
 # --- parsing ------------------------------------------------------------------------------------
 
 _NODES_LINE = re.compile(r"^\s*[-*]?\s*\**\s*nodes?\s*\**\s*:\s*(?P<body>.*)$", re.IGNORECASE | re.MULTILINE)

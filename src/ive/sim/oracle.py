@@ -26,8 +26,8 @@ name           relations besides Stacked On
 ``near4``      ``Near`` under 4 cm
 ``near8``      ``Near`` under 8 cm (the action tools' placement offset)
 ``direction``  the direction (In Front Of, Behind, To The Left Of, To The Right Of) under 4 cm
-``fine``       the direction and a distance class, ``(< 4 cm)``, ``(< 8 cm)`` or ``(< 16 cm)``:
-               e.g. ``To The Left Of (< 8 cm)``; nothing beyond 16 cm
+``fine``       the direction and a distance class, ``(within 4 cm)``, ``(within 8 cm)`` or
+               ``(within 16 cm)``: e.g. ``To The Left Of (within 8 cm)``; nothing beyond 16 cm
 ``direction8`` the direction under 8 cm (what runs recorded as ``fine`` before these oracles)
 =============  ===============================================================================
 
@@ -116,7 +116,7 @@ class Oracle:
 
 
 def _class_label(limit: float) -> str:
-    return f"(< {limit * 100:g} cm)"
+    return f"(within {limit * 100:g} cm)"
 
 
 DIRECTION_RELATIONS = RelationVocabulary(
