@@ -75,7 +75,7 @@ def comparison(tmp_path_factory):
     out = tmp_path_factory.mktemp("compare") / "cmp"
     updates: list[JobUpdate] = []
     start = time.perf_counter()
-    result = compare(METHODS, 2, STEPS, "vima5", out, workers=2, on_progress=updates.append)
+    result = compare(METHODS, 2, STEPS, "vima5", out, workers=2, on_progress=updates.append, empowerment_states=2)
     return out, result, updates, time.perf_counter() - start
 
 
@@ -117,10 +117,28 @@ def test_the_table_gives_mean_and_sd_over_seeds_and_ratios_to_the_random_selecto
         assert f"{key}_mean" in rows["ive"]
     assert float(rows["ive"]["model_calls_mean"]) == 0  # the offline symbolic reasoner calls no model
     markdown = (out / "table.md").read_text()
-    for text in ("| method | n | unique scene graphs | entropy | information gain | empowerment |",
+    header = "| method | n | unique scene graphs | entropy | information gain | empowerment (count-based) |"
+    for text in (header + " empowerment (sampled) |",
                  "unique scene graphs ÷ random", "## Cost per run", "s / interaction", " ± "):  # fmt: skip
         assert text in markdown
     assert result.table_md == out / "table.md" and not result.failed
+
+
+def test_every_run_is_evaluated_under_every_oracle_and_the_table_says_so(comparison):
+    out, result, _, _ = comparison
+    from ive.sim.oracle import ORACLES
+
+    rows = {row["method"]: row for row in csv.DictReader((out / "table.csv").open())}
+    markdown = (out / "table.md").read_text()
+    assert "## Under every evaluation oracle" in markdown and "headroom taken" in markdown
+    for oracle in ORACLES:
+        assert f"### {oracle}" in markdown
+        assert (out / f"growth-{oracle}.png").is_file() and (out / f"growth-{oracle}.svg").is_file()
+        for method in METHODS:
+            values = [metrics_of(out / method / f"seed{s}")["oracles"][oracle]["unique_scene_graphs"] for s in (0, 1)]
+            assert float(rows[method][f"{oracle}_unique_scene_graphs_mean"]) == pytest.approx(statistics.mean(values))
+    sampled = metrics_of(out / "ive" / "seed0")["empowerment_sampled"]
+    assert sampled["states"] == 2 and set(sampled["by_oracle"]) == set(ORACLES)
 
 
 def test_the_table_cells_are_the_same_in_markdown_and_html(comparison):
@@ -196,7 +214,7 @@ def test_a_rerun_skips_the_finished_jobs(comparison):
     stores = {p: p.stat().st_mtime_ns for p in out.glob("*/seed*/run.sqlite")}
     updates: list[JobUpdate] = []
     start = time.perf_counter()
-    again = compare(METHODS, 2, STEPS, "vima5", out, workers=2, on_progress=updates.append)
+    again = compare(METHODS, 2, STEPS, "vima5", out, workers=2, on_progress=updates.append, empowerment_states=2)
     seconds = time.perf_counter() - start
     assert {job.status for job in again.jobs} == {SKIPPED}
     assert set(statuses(updates).values()) == {SKIPPED}
@@ -216,7 +234,7 @@ def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
         return real_run_state(run_dir, config)
 
     monkeypatch.setattr(compare_jobs, "run_state", counting)
-    again = compare(METHODS, 2, STEPS, "vima5", out, workers=0)
+    again = compare(METHODS, 2, STEPS, "vima5", out, workers=0, empowerment_states=2)
     assert {job.status for job in again.jobs} == {SKIPPED}
     assert sorted(looked) == sorted(out / method / f"seed{seed}" for method in METHODS for seed in (0, 1))
 
@@ -224,12 +242,12 @@ def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
 def test_a_run_of_another_configuration_is_never_overwritten(comparison):
     out, *_ = comparison
     with pytest.raises(CompareError, match="steps=4"):
-        compare(METHODS, 2, STEPS + 1, "vima5", out, workers=0)
+        compare(METHODS, 2, STEPS + 1, "vima5", out, workers=0, empowerment_states=2)
 
 
 def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
     out = tmp_path / "cmp"
-    compare(["random"], [0], 3, "vima5", out, workers=0)
+    compare(["random"], [0], 3, "vima5", out, workers=0, empowerment_states=2)
     config = config_for("random", seed=1, steps=3, save_frames=False)
 
     def interrupt(progress):
@@ -240,7 +258,7 @@ def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
         explore(config, out / "random" / "seed1", interrupt)
     assert [job.state for job in plan_jobs(["random"], [0, 1, 2], 3, "vima5", out)] == ["complete", "partial", "new"]
     updates: list[JobUpdate] = []
-    result = compare(["random"], [0, 1], 3, "vima5", out, workers=0, on_progress=updates.append)
+    result = compare(["random"], [0, 1], 3, "vima5", out, workers=0, on_progress=updates.append, empowerment_states=2)
     assert [(j.seed, j.status) for j in result.jobs] == [(0, SKIPPED), (1, RESUMED)]
     assert metrics_of(out / "random" / "seed1")["interactions"] == 3
     with RunStore.open(out / "random" / "seed1" / "run.sqlite") as store:
@@ -251,7 +269,7 @@ def test_a_failed_job_is_recorded_and_the_others_still_finish(tmp_path):
     out = tmp_path / "cmp"
     missing = tmp_path / "no-such-recording"
     methods = ["random", f"ive@replay:{missing}"]
-    result = compare(methods, 1, 2, "vima5", out, workers=0)
+    result = compare(methods, 1, 2, "vima5", out, workers=0, empowerment_states=2)
     by_method = {job.method: job for job in result.jobs}
     assert by_method["random"].status == RAN
     failed = by_method[methods[1]]
@@ -292,7 +310,9 @@ def test_a_worker_that_dies_fails_only_its_own_jobs(tmp_path):
             for pid in killed:
                 os.kill(pid, signal.SIGKILL)  # as the OOM killer or a segfault in native code would
 
-    result = compare(["random"], 3, 10, "vima5", out, workers=2, on_progress=kill_the_workers_once)
+    result = compare(
+        ["random"], 3, 10, "vima5", out, workers=2, on_progress=kill_the_workers_once, empowerment_states=2
+    )
     assert killed
     outcome = {job.seed: job.status for job in result.jobs}
     failed = {seed for seed, status in outcome.items() if status == FAILED}
@@ -303,7 +323,7 @@ def test_a_worker_that_dies_fails_only_its_own_jobs(tmp_path):
     for job in result.jobs:
         if job.status == FAILED:
             assert "worker process died" in job.error
-    again = compare(["random"], 3, 10, "vima5", out, workers=0)
+    again = compare(["random"], 3, 10, "vima5", out, workers=0, empowerment_states=2)
     assert {job.seed: job.status for job in again.jobs} == {s: RESUMED if s in failed else SKIPPED for s in outcome}
 
 
@@ -319,7 +339,7 @@ def test_bad_methods_fail_before_anything_runs(tmp_path):
         (["ive@nosuchkind:model"], "unknown model backend"),
     ):
         with pytest.raises(CompareError, match=message):
-            compare(methods, 1, 2, "vima5", out, workers=0)
+            compare(methods, 1, 2, "vima5", out, workers=0, empowerment_states=2)
     assert not out.exists()
 
 
@@ -367,7 +387,7 @@ def test_a_job_on_a_machine_without_the_shared_filesystem_ships_its_run_back(tmp
 @pytest.mark.skipif(importlib.util.find_spec("torch") is not None, reason="the extra 'rl' is installed")
 def test_rl_baselines_without_the_rl_extra_fail_before_anything_runs(tmp_path):
     with pytest.raises(CompareError, match=r"sac-rnd, sac-re3 need the extra 'rl'"):
-        compare(["ive", "sac-rnd", "sac-re3"], 1, 2, "vima5", tmp_path / "cmp", workers=0)
+        compare(["ive", "sac-rnd", "sac-re3"], 1, 2, "vima5", tmp_path / "cmp", workers=0, empowerment_states=2)
     assert not (tmp_path / "cmp").exists()
 
 
@@ -376,7 +396,9 @@ def test_ray_runs_the_same_jobs_on_a_local_ray_instance(tmp_path):
     pytest.importorskip("ray", reason="the extra 'ray' is not installed")
     out = tmp_path / "cmp"
     updates: list[JobUpdate] = []
-    result = compare(["random"], 2, 2, "vima5", out, workers=2, use_ray=True, on_progress=updates.append)
+    result = compare(
+        ["random"], 2, 2, "vima5", out, workers=2, use_ray=True, on_progress=updates.append, empowerment_states=2
+    )
     assert [(j.seed, j.status) for j in result.jobs] == [(0, RAN), (1, RAN)], [j.error for j in result.jobs]
     assert json.loads((out / "comparison.json").read_text())["backend"] == "ray"
     assert {(u.seed, u.step) for u in updates if u.status == RUNNING} >= {(0, 2), (1, 2)}

@@ -40,7 +40,7 @@ WIDTH, HEIGHT = 1280, 1600
 def comparison(tmp_path_factory) -> Path:
     """A 2 methods x 2 seeds comparison with frames, two episodes per run, and every report written."""
     out = tmp_path_factory.mktemp("report") / "cmp"
-    compare(["ive", "random"], 2, 3, "vima5", out, workers=0, save_frames=True, episode_length=2)
+    compare(["ive", "random"], 2, 3, "vima5", out, workers=0, save_frames=True, episode_length=2, empowerment_states=2)
     write_report(out, runs=True)
     return out
 

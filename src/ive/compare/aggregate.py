@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +27,19 @@ METRICS: dict[str, str] = {
     "unique_scene_graphs": "unique scene graphs",
     "state_entropy": "entropy",
     "information_gain": "information gain",
-    "empowerment": "empowerment",
+    "empowerment": "empowerment (count-based)",
+    "empowerment_sampled": "empowerment (sampled)",
 }
-"""The Appendix A metrics the table and the bars report (entropies in nats), in the paper's order."""
+"""The Appendix A metrics the table and the bars report (entropies in nats), in the paper's order. The
+count-based empowerment is estimated from the transitions the agent took; the sampled one from K shared
+skills executed from sampled visited states (`ive.methods.evaluate`), under the run's own oracle."""
+
+ORACLE_METRICS: dict[str, str] = {
+    "unique_scene_graphs": "unique",
+    "state_entropy": "entropy",
+    "empowerment_sampled": "empowerment (sampled)",
+}
+"""What the table reports under every evaluation oracle (`ive runs evaluate`, metrics.json's ``oracles``)."""
 
 COSTS: dict[str, str] = {
     "model_calls": "model calls",
@@ -72,6 +82,8 @@ class MethodSummary:
     ratios: Mapping[str, Mapping[str, float | None]]
     growth_curves: tuple[tuple[float, ...], ...]
     entropy_curves: tuple[tuple[float, ...], ...]
+    oracles: Mapping[str, Mapping[str, Stat]] = field(default_factory=dict)
+    oracle_growth: Mapping[str, tuple[tuple[float, ...], ...]] = field(default_factory=dict)
 
     @property
     def runs(self) -> int:
@@ -167,14 +179,55 @@ def summarize_metrics(
     for method, records in by_method.items():
         records.sort(key=lambda item: item[0])
         values = [r for _, r in records]
-        stats = {key: Stat.of(r.get(key) for r in values) for key in METRICS}
+        stats = {key: Stat.of(metric_value(r, key) for r in values) for key in METRICS}
         costs = {key: Stat.of(r.get(key) for r in values) for key in COSTS}
         growth = tuple(tuple(float(x) for x in r.get("growth_curve", [])) for r in values)
         entropy = tuple(tuple(float(x) for x in r.get("entropy_curve", [])) for r in values)
-        summaries.append(MethodSummary(method, tuple(s for s, _ in records), stats, costs, {}, growth, entropy))
+        oracles, oracle_growth = _by_oracle(values)
+        seeds = tuple(s for s, _ in records)
+        summaries.append(MethodSummary(method, seeds, stats, costs, {}, growth, entropy, oracles, oracle_growth))
     by_name = {s.method: s for s in summaries}
     references = [by_name[method] for method in references_of(summaries)]
     return [replace(s, ratios={ref.method: _ratios(s, ref) for ref in references}) for s in summaries]
+
+
+def metric_value(metrics: Mapping[str, Any], key: str, oracle: str | None = None) -> float | None:
+    """One metric of a run's metrics.json: under its own oracle by default, or under `oracle` (from its
+    ``oracles`` evaluation); sampled empowerment from ``empowerment_sampled``. None where it is missing."""
+    if key == "empowerment_sampled":
+        sampled = metrics.get("empowerment_sampled") or {}
+        return (sampled.get("by_oracle") or {}).get(oracle or metrics.get("oracle") or "coarse")
+    if oracle is None:
+        return metrics.get(key)
+    return ((metrics.get("oracles") or {}).get(oracle) or {}).get(key)
+
+
+def oracles_of(summaries: Sequence[MethodSummary]) -> list[str]:
+    """The oracles any summarised run was evaluated under, in `ive.sim.oracle.ORACLES` order where known."""
+    found = dict.fromkeys(name for s in summaries for name in s.oracles)
+    return list(found)
+
+
+def _by_oracle(values: Sequence[Mapping[str, Any]]) -> tuple[dict[str, dict[str, Stat]], dict[str, tuple]]:
+    names = list(dict.fromkeys(name for r in values for name in (r.get("oracles") or {})))
+    stats = {
+        name: {key: Stat.of(metric_value(r, key, name) for r in values) for key in ORACLE_METRICS} for name in names
+    }
+    growth = {
+        name: tuple(
+            tuple(float(x) for x in (r.get("oracles") or {}).get(name, {}).get("growth_curve", [])) for r in values
+        )
+        for name in names
+    }
+    return stats, growth
+
+
+def headroom_taken(method: Stat, random: Stat, steps: int) -> float | None:
+    """(method - random) / (steps - random) of mean unique graphs: the share of the interactions random
+    wasted that the method turned into new graphs (1: every interaction a new graph)."""
+    if method.mean is None or random.mean is None or steps <= random.mean:
+        return None
+    return (method.mean - random.mean) / (steps - random.mean)
 
 
 def _ratios(summary: MethodSummary, reference: MethodSummary) -> dict[str, float | None]:

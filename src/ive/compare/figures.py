@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -35,6 +36,12 @@ def plot_comparison(summaries: Sequence[MethodSummary], out: Path) -> list[Path]
         figure = _plot_curves(finished, colours, attribute, ylabel, title)
         paths += _save(figure, out / stem)
     paths += _save(_plot_bars(finished, colours), out / "bars")
+    for oracle in dict.fromkeys(name for s in finished for name in s.oracle_growth):
+        curves = [replace(s, growth_curves=s.oracle_growth.get(oracle, ())) for s in finished]
+        title = f"Unique scene graphs over interactions, {oracle} oracle"
+        paths += _save(
+            _plot_curves(curves, colours, "growth_curves", "unique scene graphs", title), out / f"growth-{oracle}"
+        )
     return paths
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ive.methods import check_config, config_for, explore, get_method, parse_method, resume
+from ive.methods.evaluate import evaluate
 from ive.runs.config import AgentConfig, ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
 from ive.runs.summary import read_metrics
@@ -113,6 +114,8 @@ class Job:
     `root` and `token` let a Ray worker tell whether it sees the driver's filesystem; `archive` is
     a partial run directory (tar.gz) shipped to a worker that does not. `state` is what `plan_jobs`
     found in `out` (`complete`, `partial` or `new`, as `run_state` says); `run_job` looks again.
+    `evaluate` is the number of states to sample empowerment from when the finished run is evaluated
+    under every oracle (`ive.methods.evaluate`; 0: oracles only), or None to leave it as it is.
     """
 
     method: str
@@ -123,6 +126,7 @@ class Job:
     token: str = ""
     archive: bytes | None = field(default=None, repr=False)
     state: str = ""
+    evaluate: int | None = None
 
 
 @dataclass(frozen=True)
@@ -242,6 +246,8 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
                     report(JobUpdate(job.method, job.seed, RUNNING, 0, total))
                 explore(config, out, on_progress)
                 status = RAN
+        if job.evaluate is not None:
+            _evaluate(out, job.evaluate)
     except Exception as exc:
         error = describe_error(exc)
     seconds = time.perf_counter() - start
@@ -250,6 +256,22 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
         archive = _pack(out) if out.exists() else None
         shutil.rmtree(out.parent, ignore_errors=True)
     return JobResult(job.method, job.seed, job.out, status, error, seconds, archive)
+
+
+def needs_evaluation(job: Job) -> bool:
+    """Whether the job's finished run still lacks the evaluation the job asks for (`Job.evaluate`)."""
+    if job.evaluate is None:
+        return False
+    metrics = read_metrics(Path(job.out)) or {}
+    return "oracles" not in metrics or (job.evaluate > 0 and "empowerment_sampled" not in metrics)
+
+
+def _evaluate(out: Path, empowerment_states: int) -> None:
+    """Evaluate a finished run under every oracle (and sampled empowerment), unless it already was."""
+    metrics = read_metrics(out) or {}
+    if "oracles" in metrics and (empowerment_states == 0 or "empowerment_sampled" in metrics):
+        return
+    evaluate(out, empowerment_states=empowerment_states)
 
 
 def describe_error(exc: BaseException) -> str:

@@ -12,6 +12,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ive.methods.evaluate import SAMPLED_STATES
+
 from .aggregate import COMPARISON_FILE, ComparisonResult, summarize_runs
 from .executors import Tracker, run_local, run_ray
 from .jobs import (
@@ -21,6 +23,7 @@ from .jobs import (
     JobResult,
     JobUpdate,
     OnJobUpdate,
+    needs_evaluation,
     partial_archive,
     plan_jobs,
     run_job,
@@ -42,6 +45,8 @@ def compare(
     on_progress: OnJobUpdate | None = None,
     options: Mapping[str, Any] | None = None,
     rl_pretrain_steps: int = 0,
+    oracles: bool = True,
+    empowerment_states: int = SAMPLED_STATES,
 ) -> ComparisonResult:
     """Run every (method, seed) pair into `out/<method>/seed<k>/`, then write the table and figures.
 
@@ -51,11 +56,15 @@ def compare(
     tasks with `use_ray` (local Ray with `workers` CPUs, or the cluster at `ray_address`; the out
     directory should be on a filesystem the cluster shares, else each finished run is shipped back).
     `options` are further `ExploreConfig` fields shared by every run (`n_objects`, `tau`, ...);
-    `rl_pretrain_steps` applies to the RL baselines only. A failed job is recorded in
+    `rl_pretrain_steps` applies to the RL baselines only. With `oracles`, each finished run is also
+    evaluated under every evaluation oracle, with its sampled empowerment from `empowerment_states`
+    states (0: none), in its own job (`ive.methods.evaluate`). A failed job is recorded in
     `out/comparison.json` with its error and leaves the other jobs be.
     """
     out = Path(out)
     jobs = plan_jobs(methods, seeds, steps, preset, out, save_frames, episode_length, options, rl_pretrain_steps)
+    if oracles:
+        jobs = [replace(job, evaluate=empowerment_states) for job in jobs]
     out.mkdir(parents=True, exist_ok=True)
     header = {
         "methods": list(methods),
@@ -80,7 +89,7 @@ def compare(
     write([])
     to_run = []
     for job in jobs:
-        if job.state == "complete":
+        if job.state == "complete" and not needs_evaluation(job):
             tracker.finish(JobResult(job.method, job.seed, job.out, SKIPPED))
         else:
             tracker.update(JobUpdate(job.method, job.seed, PENDING, 0, steps))

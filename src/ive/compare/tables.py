@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .aggregate import COSTS, METRICS, MethodSummary, Stat, references_of
+from .aggregate import COSTS, METRICS, ORACLE_METRICS, MethodSummary, Stat, headroom_taken, oracles_of, references_of
 from .jobs import FAILED, JobResult
 
 
@@ -68,8 +68,48 @@ def table_rows(summaries: Sequence[MethodSummary]) -> list[dict[str, Any]]:
                 row[f"{key}_vs_{ref}"] = s.ratios.get(ref, {}).get(key)
         for key in COSTS:
             row[f"{key}_mean"] = s.costs[key].mean
+        for oracle, stats in s.oracles.items():
+            for key in ORACLE_METRICS:
+                row[f"{oracle}_{key}_mean"] = stats[key].mean
+                row[f"{oracle}_{key}_sd"] = stats[key].sd
         rows.append(row)
     return rows
+
+
+def oracle_lines(summaries: Sequence[MethodSummary], steps: int) -> list[str]:
+    """The section of unique graphs, entropy and sampled empowerment under every oracle, with the share of
+    random's wasted interactions each method turned into new graphs ("headroom taken")."""
+    oracles = oracles_of(summaries)
+    if not oracles:
+        return []
+    random = next((s for s in summaries if s.method == "random" and s.runs), None)
+    lines = ["", "## Under every evaluation oracle", "",
+             "Each run's logged states evaluated again under each oracle (`ive runs evaluate`); unique scene graphs "
+             "and entropy (nats) mean ± sd over seeds, sampled empowerment (nats), and headroom taken: "
+             "(method − random) / (interactions − random) of mean unique graphs.", ""]  # fmt: skip
+    for oracle in oracles:
+        lines += [f"### {oracle}", "", "| method | unique | entropy | empowerment (sampled) | headroom taken |",
+                  "|---|---:|---:|---:|---:|"]  # fmt: skip
+        for s in summaries:
+            stats = s.oracles.get(oracle)
+            if stats is None:
+                lines.append(f"| {s.method} | – | – | – | – |")
+                continue
+            baseline = random.oracles.get(oracle) if random is not None else None
+            taken = (
+                headroom_taken(stats["unique_scene_graphs"], baseline["unique_scene_graphs"], steps)
+                if baseline
+                else None
+            )
+            cells = [
+                format_stat(stats["unique_scene_graphs"], 1),
+                format_stat(stats["state_entropy"], 3),
+                format_stat(stats["empowerment_sampled"], 3),
+                "–" if taken is None else f"{taken:.2f}",
+            ]
+            lines.append(f"| {s.method} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines[:-1]
 
 
 def markdown_table(
@@ -106,6 +146,7 @@ def markdown_table(
     lines.append("|---|" + "---:|" * len(COSTS))
     for s in summaries:
         lines.append(f"| {s.method} | " + " | ".join(cost_cell(s, key) for key in COSTS) + " |")
+    lines += oracle_lines(summaries, int(header.get("steps") or 0))
     failed = [j for j in (_job_record(j) for j in jobs) if j["status"] == FAILED]
     if failed:
         lines += ["", "## Failed jobs", ""]

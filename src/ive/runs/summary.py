@@ -84,6 +84,7 @@ def metrics_of(
         "offline": config.offline,
         "model": config.agent.model_label,
         "preset": config.world.preset,
+        "oracle": config.world.oracle,
         "seed": config.seed,
         **summary,
         "new_unique_per_interaction": new / len(interactions),
