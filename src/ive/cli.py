@@ -7,6 +7,7 @@ bad input become a one-line message and exit code 2, never a traceback.
 from __future__ import annotations
 
 import json
+import sqlite3
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -33,14 +34,40 @@ console = Console(stderr=True)
 
 
 def _fail(message: str) -> None:
-    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)  # one line, unwrapped
     raise typer.Exit(code=2)
+
+
+def _whole(name: str, text: str, low: int = 1, high: int = 1_000_000) -> int:
+    """A count option read as text, so that `1e20` or `ten` get ive's one-line error, not a usage box."""
+    from ive.runs.config import ConfigError, check_count
+
+    value: object = text
+    try:
+        value = int(text)
+    except ValueError:
+        try:
+            number = float(text)
+        except ValueError:
+            raise ConfigError(f"--{name} must be a whole number, got {text!r}") from None
+        if number != number or number in (float("inf"), float("-inf")) or number != int(number):
+            raise ConfigError(f"--{name} must be a whole number, got {text!r}") from None
+        if not low <= number <= high:
+            raise ConfigError(f"{name.replace('-', '_')} must be between {low} and {high:,}, got {text}") from None
+        value = int(number)
+    check_count(name.replace("-", "_"), value, low, high)
+    return int(value)
 
 
 @app.command()
 def explore(
-    out: Annotated[Path | None, typer.Option(help="Run directory (default: runs/<date>-<method>).")] = None,
-    steps: Annotated[int, typer.Option(help="Interaction budget: one interaction is one attempted skill.")] = 30,
+    out: Annotated[str | None, typer.Option(help="Run directory (default: runs/<date>-<method>).")] = None,
+    steps: Annotated[
+        str,
+        typer.Option(
+            help="Interaction budget: one interaction is one attempted skill (1-1,000,000).", metavar="INTEGER"
+        ),
+    ] = "30",
     preset: Annotated[str | None, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
     seed: Annotated[int, typer.Option(help="Seeds scene layouts, the agent and the tools.")] = 0,
@@ -81,13 +108,25 @@ def explore(
         int | None,
         typer.Option(help="Replans after a Verifier NO before falling back (default: 2 with a model, 10 offline)."),
     ] = None,
-    episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
+    episode_length: Annotated[
+        str, typer.Option(help="Interactions per episode before a new seeded layout.", metavar="INTEGER")
+    ] = "100",
     oracle: Annotated[
         str, typer.Option(help="Evaluation oracle: coarse (default), near4, near8, direction, fine, direction8.")
     ] = "coarse",
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,
     pretrain_steps: Annotated[
         int | None, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
+    ] = None,
+    timeout: Annotated[
+        float | None, typer.Option(help="Seconds one model request may take (model servers; default 60).")
+    ] = None,
+    retries: Annotated[
+        int | None, typer.Option(help="Retries of a model request after a transient failure (default 2).")
+    ] = None,
+    max_failed_cycles: Annotated[
+        int | None,
+        typer.Option(help="Stop after this many cycles in a row in which a model module produced nothing usable (3)."),
     ] = None,
     resume: Annotated[
         Path | None, typer.Option(help="Continue the interrupted run in this directory (other options ignored).")
@@ -96,17 +135,20 @@ def explore(
     """Explore a tabletop scene and record the run: store, frames, metrics.json and plots.
 
     With no model configured this runs the embedded offline symbolic reasoner (no API key, no server,
-    no GPU). Interrupt with Ctrl-C at any time and continue with --resume DIR.
+    no GPU). Interrupt with Ctrl-C at any time and continue with --resume DIR: the run goes on exactly
+    as it would have. A run whose model produces nothing usable for --max-failed-cycles cycles stops
+    with exit code 1.
     """
-    from ive.methods import RunError, config_for, method_name, parse_method
+    from ive.methods import RunError, check_config, config_for, method_name, parse_method
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
+    from ive.methods.run import check_out
     from ive.models.base import ModelError
     from ive.runs.config import ConfigError, ExploreConfig
     from ive.runs.recorder import CONFIG_FILE
     from ive.runs.store import RunStoreError
 
-    target = resume
+    target: Path | None = resume
     try:
         if resume is not None:
             config = ExploreConfig.load(resume / CONFIG_FILE)
@@ -123,6 +165,9 @@ def explore(
                 "use_memory": False if no_memory else None,
                 "use_verifier": False if no_verifier else None,
                 "pretrain_steps": pretrain_steps,
+                "model_timeout": timeout,
+                "model_retries": retries,
+                "max_failed_cycles": max_failed_cycles,
             }
             knobs = {k: v for k, v in knobs.items() if v is not None}
             method = parse_method(agent)
@@ -137,21 +182,28 @@ def explore(
                 n_objects=n_objects,
                 oracle=oracle,
                 seed=seed,
-                steps=steps,
-                episode_length=episode_length,
+                steps=_whole("steps", steps),
+                episode_length=_whole("episode-length", episode_length),
                 save_frames=frames,
                 **knobs,
             )
-            stem = method_name(config.agent).replace("@", "-")
-            target = out or Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{stem}"
+            if out is not None:
+                target = check_out(out)
+            else:
+                stem = method_name(config.agent).replace("@", "-").replace(":", "-").replace("/", "-")
+                target = Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{stem}"
+        check_config(config)  # before the banner: a run that cannot start says so first, and creates nothing
         _banner(config, target, resuming=resume is not None)
         with _progress(config.steps) as update:
             result = run_resume(target, update) if resume is not None else run_explore(config, target, update)
     except (ConfigError, RunStoreError, ValueError) as error:
         _fail(str(error))
     except (RunError, ModelError) as error:
-        console.print(f"[bold red]run stopped:[/] {escape(str(error))}", highlight=False)
-        console.print(f"continue with: ive explore --resume {target}", highlight=False)
+        console.print(f"[bold red]run stopped:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
+        counts = _failure_counts(target)
+        if counts is not None:
+            console.print(f"recorded: {_failures_line(counts)}", highlight=False, soft_wrap=True)
+        console.print(f"continue with: ive explore --resume {target}", highlight=False, soft_wrap=True)
         raise typer.Exit(code=1) from None
     except KeyboardInterrupt:
         console.print(f"\ninterrupted; continue with: ive explore --resume {target}")
@@ -159,7 +211,39 @@ def explore(
     _print_result(result)
 
 
-_KNOB_FLAGS = {"max_replans": "--replans", "use_memory": "--no-memory", "use_verifier": "--no-verifier"}
+_KNOB_FLAGS = {
+    "max_replans": "--replans",
+    "use_memory": "--no-memory",
+    "use_verifier": "--no-verifier",
+    "model_timeout": "--timeout",
+    "model_retries": "--retries",
+}
+
+
+def _failure_counts(target: Path | None) -> dict | None:
+    """What the run in `target` recorded of its failures (`ive.runs.summary.failure_counts`), or None."""
+    from ive.runs.recorder import STORE_FILE
+    from ive.runs.store import RunStore, RunStoreError
+    from ive.runs.summary import failure_counts
+
+    if target is None or not (target / STORE_FILE).is_file():
+        return None
+    try:
+        with RunStore.open(target / STORE_FILE) as store:
+            return failure_counts(store)
+    except RunStoreError:
+        return None
+
+
+def _failures_line(m) -> str:
+    """Skill failures and, when there were model calls, model failures beside them."""
+    line = f"{m['interactions']} interactions, {m['failures']} failed skills"
+    if m.get("model_calls"):
+        line += (
+            f"; model: {m['model_calls']} calls, {m['failed_model_calls']} failed, "
+            f"{m.get('model_fallback_cycles', 0)} fallback cycles (no usable plan)"
+        )
+    return line
 
 
 def _banner(config, target: Path, resuming: bool) -> None:
@@ -213,10 +297,17 @@ class _progress:
 
 def _print_result(result) -> None:
     m = result.metrics
+    model = ""
+    if m.get("model_calls"):
+        model = (
+            f"; model: {m['model_calls']} calls, {m['failed_model_calls']} failed, "
+            f"{m.get('model_fallback_cycles', 0)} fallback cycles (no usable plan)"
+        )
     console.print(
         f"done: {m['interactions']} interactions, {m['unique_scene_graphs']} unique scene graphs, "
-        f"entropy {m['state_entropy']:.2f} nats, {m['failures']} failed skills, {m['wall_s']:.1f} s",
+        f"entropy {m['state_entropy']:.2f} nats, {m['failures']} failed skills{model}, {m['wall_s']:.1f} s",
         highlight=False,
+        soft_wrap=True,
     )
     typer.echo(f"run:     {result.out}")
     typer.echo(f"metrics: {result.out / 'metrics.json'}")
@@ -257,6 +348,19 @@ def compare(
         int, typer.Option(help="RL baselines only: reward-free training steps before the recorded budget.")
     ] = 0,
     report: Annotated[bool, typer.Option(help="Write OUT/report.html when done.")] = True,
+    runs: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--runs",
+            help="A finished run directory to include as it is (e.g. a person's `ive play` session); repeat it.",
+        ),
+    ] = None,
+    oracles: Annotated[
+        bool, typer.Option(help="Evaluate every run under every evaluation oracle, with sampled empowerment.")
+    ] = True,
+    empowerment_states: Annotated[
+        int, typer.Option(help="Visited states per run to sample empowerment from (0 skips it).")
+    ] = 16,
 ) -> None:
     """Run several methods over several seeds, then write a table (Markdown, CSV) and the paper's figures.
 
@@ -285,6 +389,9 @@ def compare(
                 on_progress=update,
                 options={"n_objects": n_objects, "oracle": oracle},
                 rl_pretrain_steps=pretrain_steps,
+                oracles=oracles,
+                empowerment_states=empowerment_states,
+                runs=runs or (),
             )
     except (CompareError, ConfigError) as error:
         _fail(str(error))
@@ -345,7 +452,7 @@ def report_command(
 
     try:
         typer.echo(str(write_report(path, runs=runs)))
-    except ReportError as error:
+    except (ReportError, OSError) as error:
         _fail(str(error))
 
 
@@ -356,23 +463,25 @@ def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory wri
     from ive.runs.store import RunStore, RunStoreError
 
     try:
-        store = RunStore.open(run_dir / STORE_FILE)
+        with RunStore.open(run_dir / STORE_FILE) as store:
+            steps = list(store.steps())
     except RunStoreError as error:
         _fail(str(error))
-    with store:
-        for step in store.steps():
-            record = {
-                "step": step.step,
-                "episode": step.episode,
-                "cycle": step.cycle,
-                "agent_graph": step.agent_graph,
-                "eval_graph": step.eval_graph,
-                "poses": {name: pose.to_dict() for name, pose in step.poses.items()},
-                "skills": [step.skill],
-                "outcomes": [step.outcome],
-                "action": step.action_key,
-            }
-            typer.echo(json.dumps(record))
+    except (sqlite3.DatabaseError, ValueError) as error:  # rows that do not read: a damaged store
+        _fail(f"{run_dir / STORE_FILE} is damaged: {error}")
+    for step in steps:
+        record = {
+            "step": step.step,
+            "episode": step.episode,
+            "cycle": step.cycle,
+            "agent_graph": step.agent_graph,
+            "eval_graph": step.eval_graph,
+            "poses": {name: pose.to_dict() for name, pose in step.poses.items()},
+            "skills": [step.skill],
+            "outcomes": [step.outcome],
+            "action": step.action_key,
+        }
+        typer.echo(json.dumps(record))
 
 
 @runs_app.command("evaluate")
@@ -436,6 +545,16 @@ def sim_snapshot(
         _fail(str(error))
     for path in paths:
         typer.echo(str(path))
+
+
+def _register_play_commands() -> None:
+    from ive.play.cli import play, view
+
+    app.command("play")(play)
+    app.command("view")(view)
+
+
+_register_play_commands()
 
 
 @app.command()

@@ -34,6 +34,8 @@ from .aggregate import (
     summarize_runs,
 )
 from .jobs import (
+    GIVEN,
+    given_run,
     FAILED,
     PENDING,
     RAN,
@@ -71,6 +73,8 @@ from .tables import (
 )
 
 __all__ = [
+    "GIVEN",
+    "given_run",
     "COMPARISON_FILE",
     "COSTS",
     "FAILED",

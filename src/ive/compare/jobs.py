@@ -25,6 +25,7 @@ from ive.methods import check_config, config_for, explore, get_method, parse_met
 from ive.methods.evaluate import evaluate
 from ive.runs.config import AgentConfig, ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
+from ive.runs.store import RunStore, RunStoreError
 from ive.runs.summary import read_metrics
 
 TOKEN_FILE = ".compare-token"
@@ -36,6 +37,9 @@ RL_METHODS = ("sac-rnd", "sac-re3")
 
 SKIPPED, RAN, RESUMED, FAILED, RUNNING, PENDING = "skipped", "ran", "resumed", "failed", "running", "pending"
 """Job statuses: finished before this call, run now, continued now, failed; and the two in-between ones."""
+
+GIVEN = "given"
+"""The status of a finished run a comparison is given by its directory (`given_run`), not run by it."""
 
 
 class CompareError(ValueError):
@@ -247,7 +251,7 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
                 explore(config, out, on_progress)
                 status = RAN
         if job.evaluate is not None:
-            _evaluate(out, job.evaluate)
+            evaluate_once(out, job.evaluate)
     except Exception as exc:
         error = describe_error(exc)
     seconds = time.perf_counter() - start
@@ -258,6 +262,30 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
     return JobResult(job.method, job.seed, job.out, status, error, seconds, archive)
 
 
+def given_run(path: Path) -> tuple[str, int, Path]:
+    """A finished run a comparison is given by its directory (a person's session, or any finished run):
+    its method (as its store records it), seed and absolute directory. CompareError when it is not
+    finished: no metrics.json, or fewer interactions than its budget and no end recorded (`ended` meta,
+    which a session that may stop early writes when it ends)."""
+    path = Path(path).resolve()
+    metrics = read_metrics(path)
+    if not (path / STORE_FILE).is_file() or metrics is None:
+        raise CompareError(f"{path} holds no finished run (no run store or no metrics.json)")
+    try:
+        config = ExploreConfig.load(path / CONFIG_FILE)
+        with RunStore.open(path / STORE_FILE) as store:
+            method = store.get_meta("method") or metrics.get("method") or "run"
+            ended = store.get_meta("ended")
+    except (ConfigError, RunStoreError) as error:
+        raise CompareError(f"{path} holds an unreadable run: {error}") from None
+    if metrics.get("interactions") != config.steps and not ended:
+        raise CompareError(
+            f"{path} stopped at {metrics.get('interactions')} of {config.steps} interactions and was not ended: "
+            "finish it first (`ive play --resume DIR` for a person's session, `ive explore --resume DIR` otherwise)"
+        )
+    return method, config.seed, path
+
+
 def needs_evaluation(job: Job) -> bool:
     """Whether the job's finished run still lacks the evaluation the job asks for (`Job.evaluate`)."""
     if job.evaluate is None:
@@ -266,7 +294,7 @@ def needs_evaluation(job: Job) -> bool:
     return "oracles" not in metrics or (job.evaluate > 0 and "empowerment_sampled" not in metrics)
 
 
-def _evaluate(out: Path, empowerment_states: int) -> None:
+def evaluate_once(out: Path, empowerment_states: int) -> None:
     """Evaluate a finished run under every oracle (and sampled empowerment), unless it already was."""
     metrics = read_metrics(out) or {}
     if "oracles" in metrics and (empowerment_states == 0 or "empowerment_sampled" in metrics):
@@ -361,6 +389,10 @@ def plan_jobs(
     lacking: dict[str, list[str]] = {}  # install hint -> the methods that need it
     for method in methods:
         registered = get_method(method.partition("@")[0].split("+")[0].strip())
+        if not registered.unattended:
+            raise CompareError(
+                f"{method} is a person's session and cannot be scheduled: give finished sessions with --runs DIR"
+            )
         if registered.missing():
             lacking.setdefault(registered.install, []).append(method)
     for install, names in lacking.items():

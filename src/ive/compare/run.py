@@ -17,12 +17,15 @@ from ive.methods.evaluate import SAMPLED_STATES
 from .aggregate import COMPARISON_FILE, ComparisonResult, summarize_runs
 from .executors import Tracker, run_local, run_ray
 from .jobs import (
+    GIVEN,
     PENDING,
     SKIPPED,
     TOKEN_FILE,
     JobResult,
     JobUpdate,
     OnJobUpdate,
+    evaluate_once,
+    given_run,
     needs_evaluation,
     partial_archive,
     plan_jobs,
@@ -47,6 +50,7 @@ def compare(
     rl_pretrain_steps: int = 0,
     oracles: bool = True,
     empowerment_states: int = SAMPLED_STATES,
+    runs: Sequence[Path] = (),
 ) -> ComparisonResult:
     """Run every (method, seed) pair into `out/<method>/seed<k>/`, then write the table and figures.
 
@@ -59,15 +63,19 @@ def compare(
     `rl_pretrain_steps` applies to the RL baselines only. With `oracles`, each finished run is also
     evaluated under every evaluation oracle, with its sampled empowerment from `empowerment_states`
     states (0: none), in its own job (`ive.methods.evaluate`). A failed job is recorded in
-    `out/comparison.json` with its error and leaves the other jobs be.
+    `out/comparison.json` with its error and leaves the other jobs be. `runs` are finished run
+    directories taken as they are beside the methods' jobs (people's sessions of `ive play`, say;
+    `given_run`), evaluated under every oracle like the rest.
     """
     out = Path(out)
+    given = [given_run(path) for path in runs]
     jobs = plan_jobs(methods, seeds, steps, preset, out, save_frames, episode_length, options, rl_pretrain_steps)
     if oracles:
         jobs = [replace(job, evaluate=empowerment_states) for job in jobs]
     out.mkdir(parents=True, exist_ok=True)
+    all_methods = list(dict.fromkeys([*methods, *(method for method, _, _ in given)]))
     header = {
-        "methods": list(methods),
+        "methods": all_methods,
         "seeds": sorted({job.seed for job in jobs}),
         "steps": steps,
         "preset": preset,
@@ -83,6 +91,8 @@ def compare(
         for key, job in dirs.items():
             result = known.get(key, JobResult(job.method, job.seed, job.out, PENDING))
             records.append(result.to_dict(out))
+        records += [{"method": m, "seed": seed, "dir": str(path), "status": GIVEN, "error": "", "seconds": 0.0}
+                    for m, seed, path in given]  # fmt: skip
         _write_json(out / COMPARISON_FILE, {**header, "updated": _now(), "jobs": records})
 
     tracker = Tracker(on_progress, write, steps)
@@ -106,7 +116,11 @@ def compare(
         else:
             run_local(to_run, workers, tracker)
     results = tuple(tracker.results[(job.method, job.seed)] for job in jobs)
-    summaries = summarize_runs([(job.method, job.seed, Path(job.out)) for job in jobs], methods)
+    if oracles:
+        for _, _, path in given:
+            evaluate_once(path, empowerment_states)
+    runs_summarized = [(job.method, job.seed, Path(job.out)) for job in jobs] + given
+    summaries = summarize_runs(runs_summarized, all_methods)
     table_md, table_csv = write_tables(summaries, out, header, results)
     from .figures import plot_comparison  # matplotlib loads when a comparison is drawn, not with ive.compare
 

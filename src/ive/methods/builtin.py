@@ -36,3 +36,4 @@ for method in (
     Method("sac-re3", RLSettings(algorithm="re3"), _rl_session, "SAC with RE3", _RL_NEEDS, RL_EXTRA_HINT, False),
 ):
     register_method(method)
+from . import human as _human  # noqa: E402, F401  (registers the human baselines: human-novice, -expert, -hand)

@@ -86,6 +86,8 @@ class Method:
         install: the command that installs them.
         combines: whether the name joins others with ``+`` (an ablation does; the random tool
             selector, whose explorer ignores memory and verifier, does not).
+        unattended: whether a run can go without anyone there (False for a person's session, which
+            `ive compare` takes as finished run directories instead of scheduling).
     """
 
     name: str
@@ -95,6 +97,7 @@ class Method:
     needs: tuple[str, ...] = ()
     install: str = ""
     combines: bool = True
+    unattended: bool = True
     overrides: Mapping[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:

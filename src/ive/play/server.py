@@ -1,0 +1,389 @@
+"""The web app of `ive play` and `ive view` (Starlette, served by uvicorn on 127.0.0.1), and its endpoints.
+
+`create_app(run_dir, session)` serves the page (``/``, the files of ``static/``), the run's frames and
+a small JSON API; with a `PlaySession` a person's commands go through it, without one the page is
+read-only and follows the store as it grows (`ive view`):
+
+  GET  /api/info                  the run, its objects, the skill vocabulary and its forms, the grid of each view
+  GET  /api/timeline?after=N&version=V&wait=S
+                                  positions from N on (`RunReader`) and the live session's state; waits up
+                                  to S seconds for something newer than N positions / state version V
+  GET  /api/objectives?index=P    the expert's objectives and their status at position P
+  GET  /frames/NAME.png           a saved frame, or one rendered from the recorded poses
+  POST /api/skill {text, known}   execute a skill text; the reply, and the positions after `known`
+  POST /api/locate {view, x, y}   what a click on a view falls on: object, table point, cell
+  POST /api/finish                end the person's session (the run is complete as it stands)
+
+Bad input is a JSON answer with the parser's messages, never a crash of the server. Nothing is
+fetched from the network: the page's scripts and styles are the package's own files.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from ive.methods.human import HumanAgent, HumanState, hand_tools, objective_statuses, objectives_for
+from ive.tools import PAPER_TOOLS, CellParam, ChoiceParam, NumberParam, ObjectParam, tool_box
+from ive.tools.skills import ToolRegistry
+from ive.world import DEFAULT_WORKSPACE, Workspace
+
+from .reader import RunReader
+from .session import PlaySession
+from .views import PoseRenderer, grid_geometry, locate, png
+
+STATIC = Path(__file__).resolve().parent / "static"
+"""The page's files: index.html, play.js, play.css (plain files, no build step)."""
+
+MAX_WAIT = 20.0
+"""The longest a timeline request waits for news (s)."""
+
+_FRAME_NAME = re.compile(r"^(step\d{5}|episode\d{3}_start)_(top|front)\.png$")
+
+_CSS_COLOURS = {
+    "red": "#d92929", "green": "#33a640", "blue": "#2659d9", "yellow": "#f2d926", "orange": "#f2801a",
+    "purple": "#8c40bf", "pink": "#f28cb3", "white": "#e6e6e6", "black": "#262626", "brown": "#8c5926",
+    "cyan": "#26c6d9", "grey": "#8c8c8c", "gray": "#8c8c8c",
+}  # fmt: skip
+
+
+class PlayApp:
+    """What the endpoints share: the run's reader, the session (None for `ive view`), a renderer, the page info."""
+
+    def __init__(self, run_dir: Path, session: PlaySession | None = None, workspace: Workspace = DEFAULT_WORKSPACE):
+        self.run_dir = Path(run_dir)
+        self.session = session
+        self.workspace = workspace
+        self.reader = RunReader(self.run_dir)
+        self.renderer = PoseRenderer(self.reader.config)
+        self.stopping = threading.Event()  # set when the server shuts down: waiting requests answer at once
+        self.info = self._info()
+
+    # --- what the page is told once -------------------------------------------------------------------
+
+    def _info(self) -> dict[str, Any]:
+        config = self.reader.config
+        agent = config.agent
+        mode = agent.mode if isinstance(agent, HumanAgent) else None
+        observation = self._live_observation() or self.renderer.observation()
+        objects = list(observation.objects) if observation is not None else self._objects_from_store()
+        registry = self._vocabulary(agent, mode)
+        objectives = objectives_for(objects, agent.objectives_seed) if mode == "expert" else ()
+        views = {}
+        if observation is not None:
+            views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
+        return {
+            "run": str(self.run_dir),
+            "name": self.run_dir.name,
+            "method": self.reader.method,
+            "mode": mode,
+            "readonly": self.session is None,
+            "objects": objects,
+            "colours": {name: _CSS_COLOURS.get(name.split()[0], "#999999") for name in objects},
+            "vocabulary": registry.action_types_block(),
+            "forms": [_form(spec) for spec in registry.specs],
+            "cells": list(self.workspace.cells()),
+            "views": views,
+            "cap": config.steps,
+            "episode_length": config.episode_length,
+            "objectives": [o.to_dict() for o in objectives],
+            "render_error": self.renderer.error,
+        }
+
+    def _vocabulary(self, agent: Any, mode: str | None) -> ToolRegistry:
+        if mode == "hand":
+            return hand_tools(self.workspace)
+        try:
+            return tool_box(getattr(agent, "tools", PAPER_TOOLS), self.workspace)
+        except ValueError:  # a run with a tool this installation does not know: show the paper's
+            return tool_box(PAPER_TOOLS, self.workspace)
+
+    def _objects_from_store(self) -> list[str]:
+        self.reader.refresh()
+        first = self.reader.position(0)
+        return sorted(first.poses) if first is not None else []
+
+    def _live_observation(self):
+        state = self.live_state()
+        return state.observation if state is not None else None
+
+    def live_state(self) -> HumanState | None:
+        return self.session.channel.state() if self.session is not None else None
+
+    # --- what the page asks -----------------------------------------------------------------------------
+
+    def timeline(self, after: int, version: int, wait: float) -> dict[str, Any]:
+        deadline = time.monotonic() + max(0.0, min(wait, MAX_WAIT))
+        while True:
+            total = self.reader.refresh()
+            live = self.live_state()
+            news = total > after or (live is not None and live.version > version)
+            left = deadline - time.monotonic()
+            if news or left <= 0 or self.stopping.is_set():
+                break
+            if self.session is not None:
+                self.session.channel.wait(live.version if live is not None else 0, min(left, 0.2))
+            else:
+                self.stopping.wait(min(left, 0.1))
+        return self._timeline_answer(after)
+
+    def _timeline_answer(self, after: int) -> dict[str, Any]:
+        positions = self.reader.after(after)
+        return {
+            "positions": [p.to_dict() for p in positions],
+            "total": len(self.reader.positions),
+            "live": _state_record(self.live_state()),
+            "finished": self.reader.finished(),
+        }
+
+    def objectives(self, index: int) -> list[dict[str, Any]]:
+        if not self.info["objectives"]:
+            return []
+        live = self.live_state()
+        position = self.reader.position(index)
+        if live is not None and (position is None or index == len(self.reader.positions) - 1):
+            return [s.to_dict() for s in live.objectives]
+        objectives = objectives_for(self.info["objects"], self.reader.config.agent.objectives_seed)
+        if position is None or position.cycle is None:
+            return objective_statuses(objectives, {})
+        return objective_statuses(objectives, self.reader.cycle_record(position.cycle))
+
+    def frame(self, name: str) -> Response:
+        match = _FRAME_NAME.match(name)
+        if match is None:
+            return _error(404, f"no frame {name!r}: expected step00012_top.png or episode000_start_front.png")
+        path = self.reader.frames / name
+        if path.is_file():
+            return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-cache"})
+        stem, view = match.groups()
+        self.reader.refresh()
+        position = next((p for p in reversed(self.reader.positions) if p.frame == stem), None)
+        if position is None:
+            return _error(404, f"the run has no scene {stem!r} yet")
+        observation = self.renderer.observation(position.poses)
+        if observation is None or view not in observation.views:
+            return _error(404, f"no frame was saved for {stem!r} and none can be rendered: {self.renderer.error}")
+        return Response(png(observation.view(view).rgb), media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+    def close(self) -> None:
+        self.reader.close()
+        self.renderer.close()
+
+
+def _form(spec) -> dict[str, Any]:
+    """A tool's call form for the page's completion: its verb and each parameter's kind and choices."""
+    params = []
+    for param in spec.params:
+        if isinstance(param, ObjectParam):
+            params.append({"name": param.name, "kind": "object"})
+        elif isinstance(param, ChoiceParam):
+            params.append({"name": param.name, "kind": "choice", "choices": list(param.choices)})
+        elif isinstance(param, CellParam):
+            params.append({"name": param.name, "kind": "cell"})
+        elif isinstance(param, NumberParam):
+            params.append({"name": param.name, "kind": "number", "low": param.low, "high": param.high})
+        else:
+            params.append({"name": param.name, "kind": "text"})
+    return {"tool": spec.name, "verb": spec.verb, "signature": spec.signature, "params": params}
+
+
+def _state_record(state: HumanState | None) -> dict[str, Any] | None:
+    if state is None:
+        return None
+    return {
+        "version": state.version,
+        "status": state.status,
+        "steps_done": state.steps_done,
+        "cap": state.cap,
+        "episode": state.episode,
+        "mode": state.mode,
+        "objectives": [s.to_dict() for s in state.objectives],
+        "message": state.message,
+    }
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"errors": [message]}, status_code=status)
+
+
+def _integer(request: Request, name: str, default: int) -> int:
+    try:
+        return int(request.query_params.get(name, default))
+    except ValueError:
+        return default
+
+
+async def _body(request: Request) -> dict[str, Any]:
+    try:
+        body = json.loads(await request.body() or b"{}")
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return {}
+    return body if isinstance(body, dict) else {}
+
+
+def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
+    """The page's web app over the run in `run_dir`: a person plays through `session`, or (None) the run is
+    only watched, finished or still being written."""
+    play = PlayApp(run_dir, session)
+
+    def index(request: Request) -> Response:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+
+    def info(request: Request) -> Response:
+        return JSONResponse(play.info)
+
+    def timeline(request: Request) -> Response:
+        wait = request.query_params.get("wait", "0")
+        try:
+            seconds = float(wait)
+        except ValueError:
+            seconds = 0.0
+        after, version = _integer(request, "after", 0), _integer(request, "version", -1)
+        return JSONResponse(play.timeline(max(0, after), version, seconds))
+
+    def objectives(request: Request) -> Response:
+        return JSONResponse({"objectives": play.objectives(_integer(request, "index", -1))})
+
+    def frame(request: Request) -> Response:
+        return play.frame(request.path_params["name"])
+
+    async def skill(request: Request) -> Response:
+        if play.session is None:
+            return _error(403, "this page only watches the run (ive view): nothing can be issued here")
+        body = await _body(request)
+        text = body.get("text")
+        if not isinstance(text, str) or not text.strip():
+            return _error(400, "expected a skill, e.g. move(red round, B3), in the JSON field 'text'")
+        known = body.get("known", 0) if isinstance(body.get("known", 0), int) else 0
+        reply = await _in_thread(play.session.channel.submit, text)
+        return JSONResponse({"reply": reply.to_dict(), **play._timeline_answer(max(0, known))})
+
+    async def locate_(request: Request) -> Response:
+        body = await _body(request)
+        observation = play._live_observation()
+        view = body.get("view", "top")
+        x, y = body.get("x"), body.get("y")
+        if observation is None or view not in observation.views:
+            return _error(404, f"no live view {view!r} to locate a click in")
+        if not all(isinstance(v, int | float) for v in (x, y)):
+            return _error(400, "expected the click's image point as numbers 'x' and 'y'")
+        try:
+            return JSONResponse(locate(observation, view, float(x), float(y), play.workspace))
+        except ValueError as error:
+            return _error(400, str(error))
+
+    async def finish(request: Request) -> Response:
+        if play.session is None:
+            return _error(403, "this page only watches the run (ive view)")
+        reply = await _in_thread(play.session.channel.finish)
+        return JSONResponse({"reply": reply.to_dict(), **play._timeline_answer(0)})
+
+    routes = [
+        Route("/", index),
+        Route("/api/info", info),
+        Route("/api/timeline", timeline),
+        Route("/api/objectives", objectives),
+        Route("/frames/{name}", frame),
+        Route("/api/skill", skill, methods=["POST"]),
+        Route("/api/locate", locate_, methods=["POST"]),
+        Route("/api/finish", finish, methods=["POST"]),
+        Mount("/static", StaticFiles(directory=STATIC), name="static"),
+    ]
+    app = Starlette(routes=routes)
+    app.state.play = play
+    return app
+
+
+async def _in_thread(function, *args):
+    from starlette.concurrency import run_in_threadpool
+
+    return await run_in_threadpool(function, *args)
+
+
+# --- serving ----------------------------------------------------------------------------------------------
+
+
+class PlayServer:
+    """`app` served on 127.0.0.1:`port` (0: any free port) by uvicorn: `run()` here (Ctrl-C stops it), or
+    `start()` in a background thread and `stop()`. The socket is bound at construction, so `url` is known
+    before serving, a port in use fails at once (OSError), and a request made before `run()` serves waits."""
+
+    host = "127.0.0.1"
+
+    def __init__(self, app: Starlette, port: int = 0) -> None:
+        import uvicorn
+
+        self.app = app
+        self.socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.socket.bind((self.host, port))
+            self.socket.listen(128)  # connections made before uvicorn serves wait in the backlog
+        except OSError:
+            self.socket.close()
+            raise
+        self.port = self.socket.getsockname()[1]
+        config = uvicorn.Config(app, log_level="warning", lifespan="off", timeout_graceful_shutdown=2)
+        play = getattr(app.state, "play", None)
+
+        class Server(uvicorn.Server):
+            def handle_exit(self, sig, frame) -> None:  # Ctrl-C: answer the waiting requests, then stop
+                if play is not None:
+                    play.stopping.set()
+                super().handle_exit(sig, frame)
+
+        self.server = Server(config)
+        self._play = play
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def run(self) -> None:
+        """Serve until Ctrl-C or `stop()`."""
+        try:
+            self.server.run(sockets=[self.socket])
+        finally:
+            self.socket.close()
+
+    def start(self, timeout: float = 10.0) -> PlayServer:
+        self._thread = threading.Thread(target=self.run, name="ive-play-server", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.started and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not self.server.started:
+            raise TimeoutError(f"the server on {self.url} did not start within {timeout:g} s")
+        return self
+
+    def request_stop(self) -> None:
+        """Ask the server to stop (from any thread): waiting requests are answered, then it shuts down."""
+        if self._play is not None:
+            self._play.stopping.set()
+        self.server.should_exit = True
+
+    def stop(self) -> None:
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(10)
+
+    def __enter__(self) -> PlayServer:
+        return self.start() if self._thread is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+        play = getattr(self.app.state, "play", None)
+        if play is not None:
+            play.close()

@@ -1,0 +1,377 @@
+"""People as a method (`ive.methods.human`) and the server of `ive play` / `ive view` (`ive.play`), without a
+browser: a person's interactions are recorded exactly like an agent's, bad input is the parser's message
+and records nothing, a session stopped at any moment (pause, kill -9) resumes with nothing lost, one that
+finishes early has its metrics, and the JSON endpoints never crash on bad requests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ive.agent.symbolic import PerceptionDescriber
+from ive.methods import RunError, config_for, explore, method_name, methods, parse_method
+from ive.methods.human import (
+    ENDED_META,
+    HumanAgent,
+    Objective,
+    attach_channel,
+    detach_channel,
+    ended,
+    objectives_for,
+)
+from ive.play import PlayServer, PlaySession, RunReader, create_app
+from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.recorder import pick_place_key
+from ive.runs.store import RunStore
+from ive.scene.graph import NEAR, STACKED_ON, SceneGraph
+from ive.sim import TabletopEnv
+from ive.world import DEFAULT_WORKSPACE
+
+STACK = "move(green star, Stacked On, yellow block)"
+VIMA5 = ("yellow block", "white heart", "blue ring", "red round", "green star")
+
+
+def start(out: Path, mode: str = "novice", **options) -> PlaySession:
+    session = PlaySession.start(config_for(f"human-{mode}", **{"steps": 50, **options}), out)
+    session.wait_ready()
+    return session
+
+
+def stored(out: Path):
+    with RunStore.open(out / "run.sqlite") as store:
+        return list(store.steps()), list(store.cycles()), store.episodes(), store.get_meta(ENDED_META)
+
+
+# --- the methods ------------------------------------------------------------------------------------------
+
+
+def test_the_three_human_baselines_are_methods_like_any_other():
+    for mode in ("novice", "expert", "hand"):
+        assert f"human-{mode}" in methods()
+        agent = parse_method(f"human-{mode}")
+        assert agent == HumanAgent(mode=mode) and method_name(agent) == f"human-{mode}"
+        config = config_for(f"human-{mode}", steps=400)
+        assert ExploreConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    with pytest.raises(ConfigError, match="mode must be one of novice, expert, hand"):
+        HumanAgent(mode="wizard")
+    with pytest.raises(ConfigError, match="combines with no other method"):
+        parse_method("human-novice+no-memory")
+
+
+def test_a_human_method_with_no_person_at_the_page_fails_at_once(tmp_path: Path):
+    begun = time.perf_counter()
+    with pytest.raises(RunError, match="ive play --resume"):
+        explore(config_for("human-novice", steps=5), tmp_path / "run")
+    assert time.perf_counter() - begun < 10
+
+
+# --- recording --------------------------------------------------------------------------------------------
+
+
+def test_a_persons_interactions_are_recorded_like_the_loops(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out) as session:
+        first = session.channel.submit(STACK)
+        two = session.channel.submit("move(red round, B3); arrange(blue ring)")
+        assert first.accepted and [o["step"] for o in first.outcomes] == [0]
+        assert two.accepted and len(two.outcomes) + len(two.dropped) == 2
+        steps, cycles, episodes, _ = stored(out)
+    assert [s.skill for s in steps][0] == STACK and len(steps) == 1 + len(two.outcomes)
+    assert [s.cycle for s in steps] == [0, *[1] * len(two.outcomes)]  # one cycle per command
+    assert cycles[1].record["source"] == "human" and cycles[1].record["command"].startswith("move(red round, B3);")
+    assert SceneGraph.parse(steps[0].agent_graph).relation_between("green star", "yellow block").relation == STACKED_ON
+    assert steps[0].agent_before == episodes[0].agent_graph and steps[1].agent_before == steps[0].agent_graph
+    outcome = steps[0].outcome
+    assert outcome["succeeded"] and outcome["picked"] == "green star"
+    assert steps[0].action_key == pick_place_key(outcome["command"]["pick_xy"], outcome["command"]["place_xy"],
+                                                 DEFAULT_WORKSPACE)  # fmt: skip
+    for step in steps:
+        assert (out / "frames" / f"step{step.step:05d}_top.png").is_file()
+
+
+def test_the_perceived_graph_is_the_perception_describers(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out) as session:
+        session.channel.submit(STACK)
+        observation = session.channel.state().observation
+        seen = PerceptionDescriber(VIMA5, DEFAULT_WORKSPACE).describe(observation)
+    (step,) = stored(out)[0]
+    assert step.agent_graph == seen.to_text()
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("move(purple cat, B3)", "expected one of the objects"),
+        ("move(red round, Z9)", "expected a grid cell A1..E10, got 'Z9'"),
+        ("move(red round", "expected ')' closing the call"),
+        ("I would like to move things", "expected a skill such as move(obj_a, RELATION, obj_b)"),
+        ("move(red round, B3); move(red round, Q1)", "expected a grid cell"),
+    ],
+)
+def test_bad_input_is_answered_with_the_parsers_message_and_records_nothing(tmp_path: Path, text: str, message: str):
+    out = tmp_path / "run"
+    with start(out) as session:
+        reply = session.channel.submit(text)
+        assert not reply.accepted and message in " ".join(reply.errors)
+        assert session.channel.submit(STACK).accepted  # nothing broke
+    steps, cycles, _, _ = stored(out)
+    assert [s.skill for s in steps] == [STACK] and len(cycles) == 1
+
+
+def test_moved_by_hand_an_object_goes_where_it_is_put_with_no_robot(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out, mode="hand") as session:
+        refused = session.channel.submit(STACK)
+        assert not refused.accepted and "expected one of the tools ['hand']" in refused.errors[0]
+        outside = session.channel.submit("hand(green star, 0.9, 0.1, 0)")
+        assert "expected X in [0.25, 0.75], got '0.9'" in outside.errors[0]
+        assert session.channel.submit("hand(green star, 0.62, 0.31, 90)").accepted
+    (step,) = stored(out)[0]
+    assert step.skill == "hand(green star, 0.62, 0.31, 90)" and step.succeeded
+    assert np.allclose(step.poses["green star"].position[:2], (0.62, 0.31), atol=0.005)
+    assert step.outcome["command"]["rotation"] == pytest.approx(np.pi / 2)
+    assert step.action_key.endswith(">D9")  # put down at x 0.62 m (row D), y 0.31 m (column 9)
+
+
+# --- the expert's objectives ----------------------------------------------------------------------------
+
+
+def test_the_experts_objectives_are_seeded_stacks_arrangements_and_regions():
+    objectives = objectives_for(VIMA5, 0)
+    assert objectives == objectives_for(VIMA5, 0) and objectives != objectives_for(VIMA5, 1)
+    assert [o.kind for o in objectives] == ["stack", "stack", "arrangement", "arrangement", "region", "region"]
+    assert len(objectives_for(VIMA5[:2], 3)) == 4  # no tower or line-up of three with two objects
+
+
+def test_objectives_are_judged_on_the_perceived_graph_and_cells():
+    nodes = ("a", "b", "c")
+    stack = Objective("stack", "a on b", (("a", STACKED_ON, "b"),))
+    near = Objective("arrangement", "b near a", (("b", NEAR, "a"),))
+    region = Objective("region", "c in row E", (), "c", ("E1", "E2"))
+    graph = SceneGraph(nodes, [("a", STACKED_ON, "b")])
+    assert stack.holds(graph, {}) and not near.holds(graph, {})
+    assert not stack.holds(SceneGraph(nodes, [("b", STACKED_ON, "a")]), {})  # the other way up
+    assert near.holds(SceneGraph(nodes, [("a", NEAR, "b")]), {})  # Near is symmetric
+    assert region.holds(graph, {"c": "E2"}) and not region.holds(graph, {"c": "D2"})
+
+
+def test_an_objective_the_person_makes_hold_is_ticked_and_remembered_on_resume(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out, mode="expert", objectives_seed=15) as session:  # seed 15's first: the star on the block
+        stack = session.channel.state().objectives[0].objective
+        assert stack.relations == (("green star", STACKED_ON, "yellow block"),)
+        assert not session.channel.state().objectives[0].reached
+        assert session.channel.submit(STACK).accepted
+        status = {s.objective.text: s for s in session.channel.state().objectives}
+        assert status[stack.text].reached and status[stack.text].holds
+    resumed = PlaySession.resume(out)
+    resumed.wait_ready()
+    with resumed:
+        status = {s.objective.text: s for s in resumed.channel.state().objectives}
+        assert status[stack.text].reached
+
+
+# --- ending, pausing, resuming ------------------------------------------------------------------------------
+
+
+def test_a_session_that_finishes_before_its_cap_has_its_metrics(tmp_path: Path):
+    out = tmp_path / "run"
+    session = start(out, steps=400)
+    assert not session.channel.finish().accepted  # nothing to finish before the first interaction
+    session.channel.submit(STACK)
+    session.channel.submit("move(red round, B3)")
+    assert session.channel.finish().accepted
+    assert session.done.wait(20) and session.error is None
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["interactions"] == 2 and metrics["method"] == "human-novice"
+    *_, record = stored(out)
+    assert record["interactions"] == 2 and record["cap"] == 400 and record["reason"] == "finished by the person"
+    with RunStore.open(out / "run.sqlite") as store:
+        assert ended(store) == record
+    assert session.channel.submit(STACK).errors == ("the session is finished",)
+
+
+def test_a_paused_session_resumes_with_the_world_as_it_was_left(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out, episode_length=3) as session:
+        for text in (STACK, "move(red round, B3)"):
+            session.channel.submit(text)
+    steps, _, _, record = stored(out)
+    assert record is None and (out / "metrics.json").is_file()  # paused, not ended; metrics so far
+    resumed = PlaySession.resume(out)
+    resumed.wait_ready()
+    with resumed:
+        state = resumed.channel.state()
+        assert state.steps_done == 2 and state.status == "waiting"
+        env = TabletopEnv(preset="vima5")
+        try:
+            env.restore_poses({n: (p.position, p.orientation) for n, p in steps[-1].poses.items()})
+            assert np.array_equal(env.observe().top.rgb, state.observation.top.rgb)  # the scene as it was left
+        finally:
+            env.close()
+        resumed.channel.submit("arrange(white heart)")  # the 3rd interaction ends episode 0
+        resumed.channel.submit("arrange(blue ring)")
+    steps, _, episodes, _ = stored(out)
+    assert [s.step for s in steps] == [0, 1, 2, 3] and [s.episode for s in steps] == [0, 0, 0, 1]
+    assert [e.first_step for e in episodes] == [0, 3]
+
+
+def test_a_killed_server_loses_nothing_and_play_resume_continues(tmp_path: Path):
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-c", _PLAY_SCRIPT, "play", "--out", str(out), "--port", "0", "--steps", "30"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        url = process.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:"), process.stderr.read()
+        for text in (STACK, "move(red round, B3)"):
+            assert post(url + "api/skill", {"text": text})["reply"]["accepted"]
+    finally:
+        os.kill(process.pid, signal.SIGKILL)
+        process.wait(10)
+    steps, *_ = stored(out)
+    assert [s.skill for s in steps] == [STACK, "move(red round, B3)"]
+    resumed = PlaySession.resume(out)
+    resumed.wait_ready()
+    with resumed:
+        assert resumed.channel.submit("arrange(blue ring)").outcomes[0]["step"] == 2
+    assert [s.step for s in stored(out)[0]] == [0, 1, 2]
+
+
+_PLAY_SCRIPT = """
+import sys, typer
+from ive.play.cli import play, view
+app = typer.Typer()
+app.command()(play)
+app.command()(view)
+app()
+"""
+
+
+def test_ive_play_prints_its_address_and_pauses_on_ctrl_c(tmp_path: Path):
+    out = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-c", _PLAY_SCRIPT, "play", "--mode", "expert", "--out", str(out), "--port", "0"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    url = process.stdout.readline().strip()
+    assert url.startswith("http://127.0.0.1:")
+    assert post(url + "api/skill", {"text": STACK})["reply"]["accepted"]
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=30)
+    assert process.returncode == 0, err
+    assert "paused after 1 interaction" in " ".join(err.split()) and f"ive play --resume {out}" in " ".join(err.split())
+    again = subprocess.run(
+        [sys.executable, "-c", _PLAY_SCRIPT, "play", "--out", str(out), "--port", "0"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert again.returncode == 2 and "already holds a run" in " ".join(again.stderr.split())
+    bad = subprocess.run([sys.executable, "-c", _PLAY_SCRIPT, "play", "--mode", "wizard", "--port", "0"],
+                         capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert bad.returncode == 2 and "--mode must be one of novice, expert, hand" in " ".join(bad.stderr.split())
+
+
+# --- the server -----------------------------------------------------------------------------------------
+
+
+def get(url: str) -> dict:
+    with urllib.request.urlopen(url, timeout=30) as answer:
+        return json.loads(answer.read())
+
+
+def post(url: str, body: object, raw: bytes | None = None) -> dict:
+    request = urllib.request.Request(url, data=raw if raw is not None else json.dumps(body).encode(), method="POST")
+    try:
+        with urllib.request.urlopen(request, timeout=30) as answer:
+            return json.loads(answer.read())
+    except urllib.error.HTTPError as error:
+        return {"status": error.code, **json.loads(error.read())}
+
+
+def test_the_endpoints_answer_bad_requests_and_never_crash(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out) as session, PlayServer(create_app(out, session)) as server:
+        url = server.url
+        assert post(url + "api/skill", None, raw=b"not json")["status"] == 400
+        assert post(url + "api/skill", {"text": 3})["status"] == 400
+        assert post(url + "api/locate", {"view": "top", "x": "left"})["status"] == 400
+        assert post(url + "api/locate", {"view": "side", "x": 1, "y": 1})["status"] == 404
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            urllib.request.urlopen(url + "frames/../../etc/passwd", timeout=10)
+        found = post(url + "api/locate", {"view": "top", "x": 1.0, "y": 1.0})
+        assert found["cell"] == "A1" and found["object"] is None
+        info = get(url + "api/info")
+        assert info["objects"] == list(VIMA5) and not info["readonly"] and len(info["views"]["top"]["labels"]) == 50
+        assert get(url + "api/timeline?after=x&wait=nan")["total"] == 1  # bad numbers read as defaults
+        answer = post(url + "api/skill", {"text": STACK, "known": 1})
+        assert answer["reply"]["accepted"] and [p["skill"] for p in answer["positions"]] == [STACK]
+
+
+def test_view_is_read_only_and_follows_a_run_still_being_written(tmp_path: Path):
+    out = tmp_path / "run"
+    begun = threading.Event()
+
+    def slowly(progress) -> None:
+        begun.set()
+        time.sleep(0.1)
+
+    writer = threading.Thread(target=explore, args=(config_for("random", steps=8), out, slowly), daemon=True)
+    writer.start()
+    assert begun.wait(30)
+    app = create_app(out)
+    with PlayServer(app) as server:
+        totals = []
+        known = 0
+        while known < 9:
+            answer = get(server.url + f"api/timeline?after={known}&wait=5")
+            known = answer["total"]
+            totals.append(known)
+        assert len(set(totals)) > 1 and answer["live"] is None
+        assert post(server.url + "api/skill", {"text": STACK})["status"] == 403
+        writer.join(30)
+        assert get(server.url + "api/timeline?after=9&wait=0")["finished"]
+    app.state.play.close()
+
+
+def test_a_run_without_frames_is_rendered_from_its_poses(tmp_path: Path):
+    out = tmp_path / "run"
+    explore(config_for("random", steps=2, save_frames=False), out)
+    app = create_app(out)
+    with PlayServer(app) as server, urllib.request.urlopen(server.url + "frames/step00001_top.png") as answer:
+        assert answer.headers["Content-Type"] == "image/png" and answer.read()[:4] == b"\x89PNG"
+    app.state.play.close()
+
+
+def test_the_reader_counts_unique_graphs_as_the_metrics_do(tmp_path: Path):
+    out = tmp_path / "run"
+    result = explore(config_for("random", steps=6, episode_length=3), out)
+    reader = RunReader(out)
+    reader.refresh()
+    kinds = [p.kind for p in reader.positions]
+    assert kinds == ["start", "step", "step", "step", "start", "step", "step", "step"]
+    assert reader.positions[-1].unique_eval == result.metrics["unique_scene_graphs"]
+    assert reader.finished()
+    reader.close()
+
+
+def test_a_channel_is_one_per_run_directory(tmp_path: Path):
+    attach_channel(tmp_path)
+    try:
+        with pytest.raises(RunError, match="already playing"):
+            attach_channel(tmp_path)
+    finally:
+        detach_channel(tmp_path)
