@@ -17,10 +17,12 @@ Job = tuple[str, int, int, str]
 
 
 def parse_run_args(doc: str | None, methods: Collection[str]) -> argparse.Namespace:
-    """--steps, --seeds, --methods (checked against `methods`; `args.methods` becomes a list), --workers, --json."""
+    """--steps, --seeds, --first-seed, --methods (checked against `methods`; `args.methods` becomes a list),
+    --workers, --json."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds are first-seed .. first-seed + seeds - 1")
     parser.add_argument("--methods", default=",".join(methods))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json", type=Path, help="also write the per-run results here")
@@ -35,6 +37,7 @@ def parse_run_args(doc: str | None, methods: Collection[str]) -> argparse.Namesp
 def run_pairs(run_one: Callable[[Job], dict], args: argparse.Namespace) -> list[dict]:
     """`run_one` for every (method, seed) pair in `args`, in a pool of `args.workers` processes, in a temporary root."""
     with tempfile.TemporaryDirectory() as root:
-        jobs = [(m, s, args.steps, root) for m in args.methods for s in range(args.seeds)]
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        jobs = [(m, s, args.steps, root) for m in args.methods for s in seeds]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             return list(pool.map(run_one, jobs))

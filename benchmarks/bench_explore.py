@@ -2,10 +2,14 @@
 
 Runs every (method, seed) pair as a real `ive explore` run (no frames) on the vima5 preset and prints unique
 evaluation scene graphs, state entropy, new unique graphs per interaction, seconds per interaction, and
-where the loop's time goes. The paper (Figure 6) reports IVE about 2.8x the random tool selector.
+where the loop's time goes; then the unique graphs of every method under every evaluation oracle
+(`ive.methods.evaluate`, the run's logged states evaluated again), with the share of random's wasted
+interactions each method turned into new graphs ("headroom taken"). The paper (Figure 6) reports IVE
+about 2.8x the random tool selector.
 
     python benchmarks/bench_explore.py                 # 400 interactions, 3 seeds, all methods
     python benchmarks/bench_explore.py --steps 100 --seeds 1 --methods ive,random
+    python benchmarks/bench_explore.py --first-seed 100  # seeds 100.. (development seeds, not the reported ones)
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 from _runs import Job, parse_run_args, run_pairs
 from ive.compare import Stat, format_stat
 from ive.methods import config_for, explore
+from ive.methods.evaluate import LoggedRun, oracle_metrics
 
 METHODS = ("ive", "random", "no-memory", "no-verifier", "rule")
 
@@ -31,7 +36,9 @@ def run_one(job: Job) -> dict:
     except Exception as error:  # one broken run must not hide the others' figures
         return {"method": method, "seed": seed, "error": f"{type(error).__name__}: {error}"}
     m = result.metrics
+    oracles = {name: v["unique_scene_graphs"] for name, v in oracle_metrics(LoggedRun.read(result.out)).items()}
     return {
+        "oracles": oracles,
         "method": method,
         "seed": seed,
         "unique": m["unique_scene_graphs"],
@@ -54,7 +61,8 @@ def main() -> None:
     for failed in (r for r in results if "error" in r):
         print(f"FAILED {failed['method']} seed {failed['seed']}: {failed['error']}")
     results = [r for r in results if "error" not in r]
-    print(f"vima5, {args.steps} interactions, seeds 0..{args.seeds - 1}, {args.workers} worker processes")
+    last = args.first_seed + args.seeds - 1
+    print(f"vima5, {args.steps} interactions, seeds {args.first_seed}..{last}, {args.workers} worker processes")
     print(f"{'method':<12} {'unique':>14} {'entropy':>13} {'new/inter.':>10} {'fail':>6} {'s/inter.':>9}  x random")
     by_method = {m: runs for m in methods if (runs := [r for r in results if r["method"] == m])}
     random_unique = statistics.mean(r["unique"] for r in by_method["random"]) if "random" in by_method else None
@@ -77,6 +85,26 @@ def main() -> None:
             parts.append(f"{phase} {seconds:.3f}")
         record = statistics.median(r["s_per_interaction"] - sum(r["phases"].values()) / r["interactions"] for r in runs)
         print(f"  {method:<12} " + ", ".join(parts) + f", record {record:.3f}")
+    print_oracles(by_method, args.steps)
+
+
+def print_oracles(by_method: dict[str, list[dict]], steps: int) -> None:
+    """Unique graphs (mean ± sd over seeds) of each method under each oracle, and the headroom each takes."""
+    oracles = list(next(iter(by_method.values()))[0]["oracles"])
+    print("\nunique evaluation graphs under every oracle (mean ± sd; in brackets: headroom taken over random)")
+    print("| method | " + " | ".join(oracles) + " |")
+    print("|---|" + "---:|" * len(oracles))
+    random = by_method.get("random")
+    for method, runs in by_method.items():
+        cells = []
+        for oracle in oracles:
+            values = [r["oracles"][oracle] for r in runs]
+            cell = format_stat(Stat.of(values), 1)
+            if random:
+                base = statistics.mean(r["oracles"][oracle] for r in random)
+                cell += f" ({(statistics.mean(values) - base) / (steps - base):.2f})" if steps > base else ""
+            cells.append(cell)
+        print(f"| {method} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from ive.methods import config_for, explore
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.store import RunStore
 from ive.runs.summary import read_metrics
-from ive.scene import SceneGraph
+from ive.scene import SceneGraph, parse_recorded
 
 runner = CliRunner()
 
@@ -58,8 +58,8 @@ def test_every_interaction_records_graphs_poses_skills_and_the_plan(short_run: P
     assert [s.step for s in steps] == list(range(8))
     assert [e.first_step for e in episodes] == [0, 5]
     for step in steps:
-        SceneGraph.parse(step.eval_graph)
-        SceneGraph.parse(step.agent_graph)
+        parse_recorded(step.eval_graph)
+        parse_recorded(step.agent_graph)  # the agent's own, finer vocabulary
         assert set(step.poses) == {"yellow block", "white heart", "blue ring", "red round", "green star"}
         assert step.skill != "none"
     first = cycles[0].record
@@ -251,7 +251,7 @@ def test_names_with_capitals_and_hyphens_survive_a_run_and_its_summary(tmp_path:
         steps = list(store.steps())
     for step in steps:
         assert set(SceneGraph.parse(step.eval_graph).nodes) == names  # parsed without an object list
-        assert set(SceneGraph.parse(step.agent_graph).nodes) == names
+        assert set(parse_recorded(step.agent_graph).nodes) == names
         assert set(step.poses) == names
     assert result.metrics["unique_scene_graphs"] >= 1
     lines = runner.invoke(app, ["runs", "steps", str(tmp_path / "names")]).output.splitlines()

@@ -13,14 +13,18 @@ from hypothesis import strategies as st
 
 from ive.perception import (
     CELL_MARGIN,
+    DETAILED_RELATIONS,
     DROP_OFFSET,
     PLACE_GAP,
     RELATION_OFFSET,
+    RESOLUTIONS,
     TOUCH_MARGIN,
     arrange_drop,
     cell_drop,
     describe_relations,
+    detailed_relations_from,
     perceive,
+    project,
     rests_over,
     side_drop,
     side_nominal,
@@ -28,7 +32,7 @@ from ive.perception import (
     stack_drop,
 )
 from ive.perception.masks import _hull, _row_extremes, clearance, dilate, erode, fill_convex
-from ive.scene.graph import NEAR, STACKED_ON, Relation
+from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation, Workspace
 
 H, W, HEIGHT = 128, 256, 10.0
@@ -189,11 +193,35 @@ def test_a_tall_object_beside_a_low_one_is_near_not_stacked():
     assert describe_relations(obs).edges == (Relation("low", NEAR, "tall"),)
 
 
-def test_near_is_a_bounding_box_gap_below_two_centimetres():
-    close = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.095, 0.175, 0.03)})
-    far = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.11, 0.19, 0.03)})
-    assert describe_relations(close).edges == (Relation("a", NEAR, "b"),)
-    assert describe_relations(far).edges == ()
+def test_near_is_a_gap_under_a_fraction_of_the_smaller_objects_size():
+    """The agent's own measure (8 cm objects: Near under 0.3 x 4 cm = 1.2 cm), not an oracle's fixed one."""
+    touching = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.085, 0.165, 0.03)})
+    close = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.10, 0.18, 0.03)})
+    apart = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.16, 0.24, 0.03)})
+    far = render({"a": (0.40, 0.48, 0.0, 0.08, 0.03), "b": (0.40, 0.48, 0.19, 0.27, 0.03)})
+    assert describe_relations(touching).edges == (Relation("a", NEAR, "b"),)
+    assert describe_relations(close).edges == () and describe_relations(far).edges == ()
+    detailed = {name: detailed_relations_from(perceive(obs), ["a", "b"]) for name, obs in
+                (("touching", touching), ("close", close), ("apart", apart), ("far", far))}  # fmt: skip
+    assert detailed["touching"].edges == (Relation("a", "To The Left Of (touching)", "b"),)  # a has the smaller y
+    assert detailed["close"].edges == (Relation("a", "To The Left Of (close)", "b"),)
+    assert detailed["apart"].edges == (Relation("a", "To The Left Of (apart)", "b"),)
+    assert detailed["far"].edges == ()
+
+
+def test_a_detailed_graph_reads_at_every_coarser_resolution():
+    graph = SceneGraph(
+        ["a", "b", "c", "d"],
+        [("a", STACKED_ON, "b"), ("a", "Behind (close)", "c"), ("b", "In Front Of (apart)", "d")],
+        DETAILED_RELATIONS,
+    )
+    assert project(graph, "stacks").edges == (Relation("a", STACKED_ON, "b"),)
+    assert project(graph, "touching").edges == (Relation("a", STACKED_ON, "b"),)
+    assert set(project(graph, "close").edges) == {Relation("a", STACKED_ON, "b"), Relation("a", NEAR, "c")}
+    assert len(project(graph, "apart").edges) == 3
+    assert set(project(graph, "direction").edges) == {Relation("a", STACKED_ON, "b"), Relation("a", "Behind", "c")}
+    assert project(graph, "detail") == graph
+    assert [len(project(graph, r).edges) for r in RESOLUTIONS] == [1, 1, 2, 3, 2, 3]
 
 
 def test_a_three_level_stack_rests_each_on_the_one_below():

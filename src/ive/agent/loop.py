@@ -39,6 +39,7 @@ from ive.agent.types import (
     Verifier,
     VerifierContext,
 )
+from ive.perception import perceive
 from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory, Retrieved
 from ive.scene.stacks import below, is_topmost, stack_height
@@ -306,18 +307,25 @@ class ExplorationLoop:
         return tuple(self.memory.retrieve(current, self.config.tau, limit=self.config.retrieve_limit))
 
     def _declutter(self, current: SceneGraph, step: int) -> tuple[Skill, ...]:
-        skills = declutter_skills(current, self.config.max_skills, self.tools.tools)
+        skills = declutter_skills(current, self.config.max_skills, self.tools.tools, self._plannable)
         return skills or self._fallback(current, step)
 
     def _fallback(self, current: SceneGraph, step: int) -> tuple[Skill, ...]:
         """Every plan was rejected: clear away one topmost object (chosen reproducibly) with the tool
-        box's clearing skill (the arranger's); nothing when the box has no such tool."""
+        box's clearing skill (the arranger's), preferring those the tools can plan here (an object the
+        graph shows free may still be hidden under another); nothing when the box has no such tool."""
         movable = [n for n in current.nodes if is_topmost(current, n)] or list(current.nodes)
-        if not movable:
+        clearing = {n: skill for n in movable if (skill := self.tools.tools.clearing_skill(n, current.nodes))}
+        if not clearing:
             return ()
+        choices = [n for n, skill in clearing.items() if self._plannable(skill)] or list(clearing)
         rng = np.random.default_rng([self.seed, step, 1])
-        skill = self.tools.tools.clearing_skill(movable[int(rng.integers(len(movable)))], current.nodes)
-        return (skill,) if skill is not None else ()
+        return (clearing[choices[int(rng.integers(len(choices)))]],)
+
+    def _plannable(self, skill: Skill) -> bool:
+        """Whether the action tools can plan `skill` in the current view (a dry run: nothing moves)."""
+        observation = self._observation or self.robot.observe()
+        return not isinstance(self.tools.plan(skill, perceive(observation, self.tools.workspace)), SkillOutcome)
 
     # --- learning ------------------------------------------------------------------------------
 
@@ -358,12 +366,15 @@ class ExplorationLoop:
         return calls
 
 
-def declutter_skills(graph: SceneGraph, limit: int, tools: ToolBox) -> tuple[Skill, ...]:
+def declutter_skills(
+    graph: SceneGraph, limit: int, tools: ToolBox, feasible: Callable[[Skill], bool] = lambda skill: True
+) -> tuple[Skill, ...]:
     """Decluttering mode: clear away the topmost objects of the tallest stacks, then of the most crowded
-    ones, at most `limit` skills, each the tool box's clearing skill (none when it has no such tool)."""
+    ones, at most `limit` skills, each the tool box's clearing skill (none when it has no such tool)
+    that `feasible` lets through."""
     crowd = Counter(itertools.chain.from_iterable((e.subject, e.object) for e in graph.edges))
     stacked = [n for n in graph.nodes if below(graph, n) is not None and is_topmost(graph, n)]
     stacked.sort(key=lambda n: -stack_height(graph, n))
     crowded = [n for n, _ in crowd.most_common() if n not in stacked and is_topmost(graph, n)]
     skills = (tools.clearing_skill(n, graph.nodes) for n in stacked + crowded)
-    return tuple(itertools.islice((s for s in skills if s is not None), limit))
+    return tuple(itertools.islice((s for s in skills if s is not None and feasible(s)), limit))

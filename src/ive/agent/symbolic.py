@@ -3,11 +3,13 @@
 It implements the three core modules of the paper without a VLM, so that `ive explore` explores
 well out of the box and researchers have a model-free baseline to cite:
 
-- `PerceptionDescriber`: the scene graph from segmentation + depth (`ive.perception`), the agent's
-  own Stacked On / Near, never the simulator's evaluation oracle.
+- `PerceptionDescriber`: the scene graph from segmentation + depth (`ive.perception`) in the agent's
+  own vocabulary (Stacked On, directions, distance classes relative to the objects' size), never the
+  simulator's evaluation oracle.
 - `SymbolicExplorer`: imagines the graphs reachable by at most N skills with `SkillEffectModel`
   (rules for what each skill does, corrected by the transitions seen so far) and proposes the plan
-  whose imagined graphs are most novel by edit distance to memory, ties broken by predicted success.
+  whose imagined graphs are new at the most resolutions of the agent's own relations, weighted by
+  the predicted chance of success.
 - `SymbolicVerifier`: physical rules (only the topmost object can be picked, stack height limit,
   no stacking on tops that keep failing) plus the empirical failure rate of the same skill from
   similar graphs in memory; recommends decluttering when recent transitions keep failing.
@@ -17,6 +19,8 @@ It sees only what the agent sees (observations, its own graphs, its memory); not
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections import Counter, defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -25,7 +29,15 @@ import numpy as np
 
 from ive.agent.types import ExplorerContext, Proposal, Verdict, VerifierContext
 from ive.perception import RELATION_OFFSET, Perception, perceive
-from ive.perception.relations import NEAR_GAP, relations_from
+from ive.perception.relations import (
+    DETAILED_RELATIONS,
+    RESOLUTIONS,
+    detailed_relations_from,
+    direction_of,
+    distance_class,
+    projections,
+    relations_from,
+)
 from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.scene.stacks import above, below, is_topmost, stack_height, top_of_stack
@@ -35,16 +47,24 @@ from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
 MAX_STACK_HEIGHT = 3
 """Most objects the verifier lets stand in one stack."""
 
+DISTANCE_BONUS = 0.01
+"""Novelty an imagined graph gains per unit of edit distance to its nearest stored graph (up to 5)."""
+
 
 class PerceptionDescriber:
-    """Scene Describer from perception: Stacked On / Near measured in the top RGB-D view."""
+    """Scene Describer from perception: Stacked On / Near measured in the top RGB-D view, or, `detailed`,
+    the agent's finer vocabulary (directions and distance classes; `ive.perception.relations`)."""
 
-    def __init__(self, objects: Sequence[str], workspace: Workspace = DEFAULT_WORKSPACE) -> None:
+    def __init__(self, objects: Sequence[str], workspace: Workspace = DEFAULT_WORKSPACE, detailed: bool = False):
         self.objects = tuple(objects)
         self.workspace = workspace
+        self.detailed = detailed
 
     def describe(self, observation: Observation) -> SceneGraph:
-        return relations_from(perceive(observation, self.workspace), self.objects)
+        perception = perceive(observation, self.workspace)
+        if self.detailed:
+            return detailed_relations_from(perception, self.objects)
+        return relations_from(perception, self.objects)
 
 
 # --- the scene as the reasoner imagines it ------------------------------------------------------
@@ -79,25 +99,34 @@ class SkillEffectModel:
 
     Rules, read from each skill's `effect` in the tool box: the moved object leaves all its relations;
     `OnTop` puts it on the top of the target's stack; `Beside` puts it `RELATION_OFFSET` beside the
-    target, and it is Near whatever ends within `NEAR_GAP` of it; `AtPoint` (a grid cell) puts it
-    there and `Offset` that far from where it was, on the table; `Cleared` (arrange) puts it alone;
-    `InPlace` (a turn) changes nothing it can predict.
-    Corrections: a (graph, skill) pair seen before predicts the graph it most often led to; whether
-    a direction skill leaves the pair Near is the majority of what was observed for that pair.
-    Success is the Laplace-smoothed rate of the same skill kind on the same target.
+    target; `AtPoint` (a grid cell) puts it there and `Offset` that far from where it was, on the table;
+    `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict. From the
+    imagined footprints it then takes its direction and distance class to every object (a detailed
+    graph, `ive.perception.DETAILED_RELATIONS`) or is Near what it ends touching (a plain one).
+    Corrections: a skill seen before from the same scene, the moved object lifted out (where it stood
+    does not change where it lands), predicts the graph it most often led to; an object that mostly
+    ended elsewhere when put on a surface (into a ring, slid off) is imagined there; whether a
+    direction skill leaves the pair Near is the majority of what was observed (plain graphs).
+    Success is the Laplace-smoothed rate of the skill kind onto the same surface, sharpened by the
+    moving object's own record there.
     """
 
     tools: ToolBox = DEFAULT_TOOLS
     seen: dict[tuple[SceneGraph, str], Counter[SceneGraph]] = field(default_factory=lambda: defaultdict(Counter))
     near_counts: dict[tuple[str, str, str], list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
-    success_counts: dict[tuple[str, str | None], list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
+    success_counts: dict[tuple, list[int]] = field(default_factory=lambda: defaultdict(lambda: [0, 0]))
+    landed: dict[tuple[str, str, str | None], Counter[str | None]] = field(default_factory=lambda: defaultdict(Counter))
 
     def observe(self, before: SceneGraph, skill: Skill, after: SceneGraph, succeeded: bool) -> None:
         """Learn from one executed skill."""
-        self.seen[(before, str(skill))][after] += 1
-        counts = self.success_counts[(self.tools.kind(skill), skill.target)]
-        counts[0] += int(succeeded)
-        counts[1] += 1
+        self.seen[(_without(before, skill.obj), str(skill))][after] += 1
+        surface = self._surface(before, skill)
+        if isinstance(self.tools.effect(skill), OnTop):
+            self.landed[(self.tools.kind(skill), skill.obj, surface)][below(after, skill.obj)] += 1
+        for key in ((self.tools.kind(skill), surface), (self.tools.kind(skill), surface, skill.obj)):
+            counts = self.success_counts[key]
+            counts[0] += int(succeeded)
+            counts[1] += 1
         effect = self.tools.effect(skill)
         if isinstance(effect, Beside) and succeeded:
             near = self.near_counts[(skill.obj, effect.direction, effect.target)]
@@ -105,12 +134,26 @@ class SkillEffectModel:
             near[0] += int(relation is not None and relation.relation == NEAR)
             near[1] += 1
 
-    def success_rate(self, skill: Skill) -> float:
-        ok, total = self.attempts(skill)
-        return (ok + 1) / (total + 2)
+    def _surface(self, graph: SceneGraph, skill: Skill) -> str | None:
+        """What the object is put on or beside: the top of the target's stack for a stack."""
+        if skill.target is not None and isinstance(self.tools.effect(skill), OnTop) and skill.target in graph.nodes:
+            return top_of_stack(graph, skill.target)
+        return skill.target
 
-    def attempts(self, skill: Skill) -> tuple[int, int]:
-        ok, total = self.success_counts.get((self.tools.kind(skill), skill.target), (0, 0))
+    def success_rate(self, skill: Skill, graph: SceneGraph | None = None) -> float:
+        """Laplace-smoothed success of this skill kind onto the same surface, sharpened by this object's
+        own record there (it backs off to the kind's rate where the object has none)."""
+        surface = skill.target if graph is None else self._surface(graph, skill)
+        kind = self.tools.kind(skill)
+        ok, total = self.success_counts.get((kind, surface), (0, 0))
+        prior = (ok + 1) / (total + 2)
+        ok, total = self.success_counts.get((kind, surface, skill.obj), (0, 0))
+        return (ok + 2 * prior) / (total + 2)
+
+    def attempts(self, skill: Skill, graph: SceneGraph | None = None) -> tuple[int, int]:
+        """(successes, tries) of this skill kind onto the same surface."""
+        surface = skill.target if graph is None else self._surface(graph, skill)
+        ok, total = self.success_counts.get((self.tools.kind(skill), surface), (0, 0))
         return ok, total
 
     def predict(self, state: Imagined, skill: Skill) -> Imagined:
@@ -119,20 +162,35 @@ class SkillEffectModel:
         effect = self.tools.effect(skill)
         if skill.obj not in graph.nodes or not is_topmost(graph, skill.obj) or isinstance(effect, InPlace):
             return state
-        learned = self.seen.get((graph, str(skill)))
+        lifted = replace(state, graph=_without(graph, skill.obj))
+        learned = self.seen.get((lifted.graph, str(skill)))
+        outcome = learned.most_common(1)[0][0] if learned else None
+        if isinstance(effect, OnTop) and outcome is None:
+            effect = self._landing(state, skill, effect)
         centre = self._new_centre(state, skill.obj, effect)
         centres = dict(state.centres)
         if centre is not None:
             centres[skill.obj] = centre
         else:
             centres.pop(skill.obj, None)
-        if learned:
-            return replace(state, graph=learned.most_common(1)[0][0], centres=centres)
-        lifted = replace(
-            state, graph=graph.with_edges(e for e in graph.edges if skill.obj not in (e.subject, e.object))
-        )
+        if outcome is not None:
+            return replace(state, graph=outcome, centres=centres)
         edges = list(lifted.graph.edges) + self._new_edges(lifted, skill.obj, effect, centres)
         return replace(state, graph=graph.with_edges(edges), centres=centres)
+
+    def _landing(self, state: Imagined, skill: Skill, effect: OnTop) -> object:
+        """A stacking effect as experience corrects it: where this object mostly ended when put on this surface
+        (another object, or the table about there: into a ring, or slid off)."""
+        surface = self._surface(state.graph, skill)
+        landed = self.landed.get((self.tools.kind(skill), skill.obj, surface))
+        if not landed:
+            return effect
+        support = landed.most_common(1)[0][0]
+        if support == surface:
+            return effect
+        if support is not None and support in state.graph.nodes and support != skill.obj:
+            return OnTop(support)
+        return AtPoint(state.centres[surface]) if surface in state.centres else effect
 
     @staticmethod
     def _new_centre(state: Imagined, moved: str, effect: object) -> tuple[float, float] | None:
@@ -155,30 +213,56 @@ class SkillEffectModel:
         self, state: Imagined, moved: str, effect: object, centres: Mapping[str, tuple[float, float]]
     ) -> list[Relation]:
         """Edges the moved object gains; `state` is the scene with it lifted out."""
-        if isinstance(effect, OnTop):
-            return [Relation(moved, STACKED_ON, top_of_stack(state.graph, effect.target))]
+        support = top_of_stack(state.graph, effect.target) if isinstance(effect, OnTop) else None
+        edges = [Relation(moved, STACKED_ON, support)] if support is not None else []
+        if state.graph.relations is DETAILED_RELATIONS:
+            return edges + self._detailed_by_geometry(state, moved, centres, support)
         if isinstance(effect, Beside):
             votes = self.near_counts.get((moved, effect.direction, effect.target))
             if votes and votes[1]:
                 near_target = votes[0] * 2 >= votes[1]
                 others = [n for n in self._near_by_geometry(state, moved, centres) if n != effect.target]
                 return [Relation(moved, NEAR, n) for n in others + ([effect.target] if near_target else [])]
+        if support is not None:
+            return edges
         return [Relation(moved, NEAR, n) for n in self._near_by_geometry(state, moved, centres)]
 
     @staticmethod
-    def _near_by_geometry(state: Imagined, moved: str, centres: Mapping[str, tuple[float, float]]) -> list[str]:
+    def _gap(state: Imagined, a: str, b: str, centres: Mapping[str, tuple[float, float]]) -> tuple[float, float]:
+        """The imagined gap (m) between two footprints (squares of their radii about their centres), and
+        the smaller radius."""
+        (ax, ay), (bx, by) = centres[a], centres[b]
+        ra, rb = state.radii.get(a, 0.05), state.radii.get(b, 0.05)
+        return math.hypot(max(0.0, abs(ax - bx) - ra - rb), max(0.0, abs(ay - by) - ra - rb)), min(ra, rb)
+
+    def _near_by_geometry(self, state: Imagined, moved: str, centres: Mapping[str, tuple[float, float]]) -> list[str]:
         if moved not in centres:
             return []
-        mx, my = centres[moved]
-        mr = state.radii.get(moved, 0.05)
         near = []
-        for other, (ox, oy) in centres.items():
+        for other in centres:
             if other == moved or below(state.graph, other) is not None:
                 continue  # only objects standing on the table end up beside the moved one
-            gap = max(abs(mx - ox), abs(my - oy)) - mr - state.radii.get(other, 0.05)
-            if gap < NEAR_GAP:
+            if distance_class(*self._gap(state, moved, other, centres)) == "touching":
                 near.append(other)
         return near
+
+    def _detailed_by_geometry(
+        self, state: Imagined, moved: str, centres: Mapping[str, tuple[float, float]], support: str | None
+    ) -> list[Relation]:
+        """The moved object's direction and distance class to every object not in its stack (as
+        `ive.perception.detailed_relations_from` would see them, from imagined footprints)."""
+        if moved not in centres:
+            return []
+        edges = []
+        for other in centres:
+            if other in (moved, support):
+                continue
+            distance = distance_class(*self._gap(state, moved, other, centres))
+            if distance is None:
+                continue
+            first, second = sorted((moved, other))
+            edges.append(Relation(first, f"{direction_of(centres[first], centres[second])} ({distance})", second))
+        return edges
 
 
 # --- the explorer -----------------------------------------------------------------------------
@@ -218,6 +302,7 @@ class _Plan:
     states: tuple[SceneGraph, ...]
     novelty: float
     success: float
+    weight: float = 1.0  # the last skill's share of the novelty: its discount times the plan's success
 
     @property
     def score(self) -> tuple[float, float]:
@@ -225,15 +310,19 @@ class _Plan:
 
 
 class SymbolicExplorer:
-    """Explorer by symbolic imagination: beam search over imagined graphs, scored by novelty.
+    """Explorer by symbolic imagination: beam search over imagined graphs, scored by expected novelty.
 
-    It imagines plans of up to `lookahead` skills (at most N = `max_skills`) with the effect model
-    and proposes the most novel one. A plan's novelty counts the imagined graphs along it that are
-    new (in neither memory nor earlier in the plan), the i-th weighted by `discount`**i since later
-    imagined graphs are less certain, plus a small bonus for each one's edit distance to its nearest
-    stored graph; ties are broken by the predicted chance that every skill succeeds. First skills
-    the Verifier rejected earlier in the step are not proposed again. Without memory (the
-    ablation), only the current graph counts as seen.
+    It imagines plans of up to `lookahead` skills (at most N = `max_skills`) with the effect model.
+    Novelty is measured in the agent's own space, not the evaluation's: an imagined graph counts once
+    for every resolution at which it is new (`ive.perception.relations.RESOLUTIONS`: stack structure,
+    Near at each of the agent's distance classes, directions, everything), so a plan is not tied to
+    one threshold and a new stack (new at all of them) outweighs a nudge (new in its distances only).
+    The i-th imagined graph is weighted by `discount`**i and by the predicted chance that the plan
+    gets that far (a skill that fails finds nothing new), plus a small bonus for its edit distance to
+    the nearest stored graph. It proposes the best plan whose first skill the action tools can plan in
+    this view (`feasible`, asked about the best `feasibility_checks` only) and that the Verifier has
+    not rejected earlier in the step. Without memory (the ablation), only the current graph counts
+    as seen.
 
     The default lookahead is 1 (replan after every skill from a fresh observation), which explored
     better and faster than imagining further ahead (BENCHMARKS.md, design measurements).
@@ -253,8 +342,12 @@ class SymbolicExplorer:
         seed: int = 0,
         workspace: Workspace = DEFAULT_WORKSPACE,
         discount: float = 0.3,
+        feasible: Feasibility | None = None,
+        feasibility_checks: int = 12,
     ) -> None:
         self.objects = tuple(objects)
+        self.feasible = feasible
+        self.feasibility_checks = feasibility_checks
         self.effects = effects
         self.memory = memory
         self.tools = tools
@@ -264,15 +357,21 @@ class SymbolicExplorer:
         self.workspace = workspace
         self.discount = discount
         self.rng = np.random.default_rng(seed)
+        self._projected: dict[str, set[tuple]] = {r: set() for r in RESOLUTIONS}
+        self._projected_rows = 0  # memory graphs already read into `_projected` (memory only grows)
+        self._ranked: tuple[Observation, list[_Plan]] | None = None  # this step's plans, for re-proposals
 
     def reseed(self, seed: Sequence[int] | int) -> None:
         """Make the next proposal reproducible (the loop reseeds per interaction for resumes)."""
         self.rng = np.random.default_rng(seed)
+        self._ranked = None
 
     def propose(self, context: ExplorerContext) -> Proposal:
-        start = Imagined.from_observation(context.current, context.observation, self.workspace)
-        rejected = {tuple(str(s) for s in f.proposal.skills[:1]) for f in context.feedback}
-        plan = self._search(start, rejected)
+        if self._ranked is None or self._ranked[0] is not context.observation:  # a new step: imagine afresh
+            start = Imagined.from_observation(context.current, context.observation, self.workspace)
+            self._ranked = (context.observation, self._search(start))
+        rejected = {str(f.proposal.skills[0]) for f in context.feedback if f.proposal.skills}
+        plan = self._first_feasible([p for p in self._ranked[1] if str(p.skills[0]) not in rejected], context)
         if plan is None:
             return Proposal(None, (), "no skill can change the scene", ("nothing to propose",))
         reasoning = (
@@ -281,55 +380,107 @@ class SymbolicExplorer:
         )
         return Proposal(plan.states[-1], plan.skills, reasoning)
 
-    def _search(self, start: Imagined, rejected: set[tuple[str, ...]]) -> _Plan | None:
+    def _first_feasible(self, plans: Sequence[_Plan], context: ExplorerContext) -> _Plan | None:
+        """The most novel plan whose first skill the action tools can plan in this view (asking about the
+        first `feasibility_checks` only), else the most novel one."""
+        if self.feasible is None:
+            return plans[0] if plans else None
+        for plan in plans[: self.feasibility_checks]:
+            if not self.feasible(plan.skills[0], context.observation):
+                return plan
+        return plans[0] if plans else None
+
+    def _search(self, start: Imagined) -> list[_Plan]:
+        """Every plan the beam imagined, most novel first."""
         seen = self._seen_graphs(start.graph)
         beam: list[tuple[_Plan, Imagined]] = [(_Plan((), (start.graph,), 0.0, 1.0), start)]
-        best: _Plan | None = None
-        for depth in range(min(self.lookahead, self.max_skills)):
+        ranked: list[_Plan] = []
+        for _ in range(min(self.lookahead, self.max_skills)):
             expanded: list[tuple[_Plan, Imagined]] = []
             for plan, state in beam:
                 for skill in candidate_skills(state.graph, self.tools, self.rng):
-                    if depth == 0 and (str(skill),) in rejected:
-                        continue
                     child = self._extend(plan, state, skill, seen)
                     if child is not None:
                         expanded.append(child)
             if not expanded:
                 break
             order = self.rng.permutation(len(expanded))  # random tie-breaking among equal scores
-            expanded = sorted((expanded[i] for i in order), key=lambda item: item[0].score, reverse=True)
+            expanded = self._with_distance_bonus([expanded[i] for i in order], seen)
             beam = expanded[: self.beam_width]
-            if best is None or beam[0][0].score > best.score:
-                best = beam[0][0]
-        return best
+            ranked.extend(plan for plan, _ in expanded)
+        return sorted(ranked, key=lambda plan: plan.score, reverse=True)  # stable: shorter plans win ties
 
     def _extend(self, plan: _Plan, state: Imagined, skill: Skill, seen: _Seen) -> tuple[_Plan, Imagined] | None:
         after = self.effects.predict(state, skill)
         if after.graph == state.graph:
             return None
-        success = plan.success * self.effects.success_rate(skill)
-        new = after.graph not in plan.states and not seen.contains(after.graph)
-        weight = self.discount ** len(plan.skills)
-        novelty = plan.novelty + weight * ((1.0 if new else 0.0) + 0.01 * seen.distance(after.graph))
-        child = _Plan(plan.skills + (skill,), plan.states + (after.graph,), novelty, success)
-        return child, after
+        success = plan.success * self.effects.success_rate(skill, state.graph)
+        new = seen.new_resolutions(after.graph, plan.states)
+        weight = self.discount ** len(plan.skills) * success  # a skill that fails finds nothing new
+        novelty = plan.novelty + weight * new
+        return _Plan(plan.skills + (skill,), plan.states + (after.graph,), novelty, success, weight), after
+
+    @staticmethod
+    def _with_distance_bonus(expanded: list[tuple[_Plan, Imagined]], seen: _Seen) -> list[tuple[_Plan, Imagined]]:
+        """`expanded` sorted by score, the last imagined graph's edit distance to memory added as a small
+        bonus (at most `DISTANCE_BONUS` x 5) to the plans it could reorder: those close enough to the best."""
+        expanded.sort(key=lambda item: item[0].score, reverse=True)
+        floor = expanded[0][0].novelty - 5 * DISTANCE_BONUS
+        close = 0
+        while close < len(expanded) and expanded[close][0].novelty >= floor:
+            plan, state = expanded[close]
+            bonus = plan.weight * DISTANCE_BONUS * seen.distance(plan.states[-1])
+            expanded[close] = (replace(plan, novelty=plan.novelty + bonus), state)
+            close += 1
+        expanded[:close] = sorted(expanded[:close], key=lambda item: item[0].score, reverse=True)
+        return expanded
 
     def _seen_graphs(self, current: SceneGraph) -> _Seen:
-        return _Seen(self.memory, current)
+        if self.memory is None:
+            return _Seen(None, current, {r: {view} for r, view in _views(current).items()})
+        for graph in itertools.islice(self.memory, self._projected_rows, None):  # what memory gained since
+            for resolution, view in _views(graph).items():
+                self._projected[resolution].add(view)
+        self._projected_rows = len(self.memory)
+        return _Seen(self.memory, current, self._projected)
+
+
+def _without(graph: SceneGraph, obj: str) -> SceneGraph:
+    """`graph` with `obj` lifted out: none of its relations."""
+    return graph.with_edges(e for e in graph.edges if obj not in (e.subject, e.object))
+
+
+def _views(graph: SceneGraph) -> dict[str, tuple]:
+    """A hashable key of `graph` read at each resolution (`ive.perception.project`), memoised."""
+    views = _VIEWS.get(graph)
+    if views is None:
+        if len(_VIEWS) > 100_000:
+            _VIEWS.clear()
+        views = _VIEWS[graph] = {r: (graph.nodes, edges) for r, edges in projections(graph).items()}
+    return views
+
+
+_VIEWS: dict[SceneGraph, dict[str, tuple]] = {}
 
 
 class _Seen:
-    """What counts as already seen: memory, or only the current graph without it."""
+    """What counts as already seen, at every resolution of the agent's graphs: memory's graphs read at
+    that resolution (`ive.perception.project`), or only the current graph's without memory."""
 
-    def __init__(self, memory: Memory | None, current: SceneGraph) -> None:
+    def __init__(self, memory: Memory | None, current: SceneGraph, projected: Mapping[str, set[tuple]]) -> None:
         self.memory = memory if memory is not None and len(memory) else None
         self.current = current
+        self.projected = projected
         self._cache: dict[SceneGraph, int] = {}
 
-    def contains(self, graph: SceneGraph) -> bool:
-        if self.memory is None:
-            return graph == self.current
-        return graph in self.memory
+    def new_resolutions(self, graph: SceneGraph, plan_states: Sequence[SceneGraph]) -> int:
+        """At how many resolutions `graph` is new: in neither memory nor earlier in the plan."""
+        count = 0
+        earlier = [_views(s) for s in plan_states]
+        for resolution, view in _views(graph).items():
+            if view not in self.projected[resolution] and all(e[resolution] != view for e in earlier):
+                count += 1
+        return count
 
     def distance(self, graph: SceneGraph) -> float:
         if graph not in self._cache:
@@ -405,7 +556,7 @@ class SymbolicVerifier:
                 return "cannot stack an object on itself"
             if stack_height(graph, skill.target) + 1 > self.max_stack:
                 return f"the stack under {skill.target} would exceed {self.max_stack} objects"
-        ok, total = self.effects.attempts(skill)
+        ok, total = self.effects.attempts(skill, graph)
         if total >= self.min_evidence and (total - ok) / total > self.max_failure_rate:
             kind = self.effects.tools.kind(skill)
             return f"{kind} onto {skill.target or 'free space'} failed {total - ok} of {total} times"

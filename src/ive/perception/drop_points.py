@@ -94,7 +94,7 @@ def placement_map(
 
 def free_clearance(perception: Perception, moved: ObjectGeometry) -> np.ndarray:
     """Half-side (m) of the free square centred on each pixel, with `moved` lifted away."""
-    return perception.clearance_m(perception.free_space(ignore=[moved.name]))
+    return perception.free_clearance_m(ignore=[moved.name])
 
 
 def fits(

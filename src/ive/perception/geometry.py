@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -99,6 +99,7 @@ class Perception:
     in_workspace: np.ndarray
     objects: Mapping[str, ObjectGeometry]
     pixel_pitch: float
+    _memo: dict = field(default_factory=dict, init=False, repr=False)  # measurements asked for again
 
     @property
     def heights(self) -> np.ndarray:
@@ -121,6 +122,16 @@ class Perception:
     def clearance_m(self, free: np.ndarray) -> np.ndarray:
         """For each free pixel, the half-side (m) of the free square centred on it (0 where occupied)."""
         return (clearance(free) - 0.5).clip(min=0.0) * self.pixel_pitch
+
+    def free_clearance_m(self, ignore: Iterable[str] = ()) -> np.ndarray:
+        """`clearance_m` of `free_space(ignore)`, measured once per set of objects ignored (read-only: every
+        tool planning in this view shares it)."""
+        key = ("free clearance", frozenset(ignore))
+        if key not in self._memo:
+            clear = self.clearance_m(self.free_space(key[1]))
+            clear.flags.writeable = False
+            self._memo[key] = clear
+        return self._memo[key]
 
     def edge_distance(self) -> np.ndarray:
         """For each pixel, its distance (m) to the nearest workspace edge (negative outside)."""

@@ -13,13 +13,22 @@ Definitions (top view; thresholds in metres):
   height exceeds the median height of b's pixels bordering a (within `BORDER_PIXELS`) by
   `STACK_MIN_LIFT`. This holds for a block on a block and for an object inside a bowl, and not for
   an object beside a taller one. With several candidate supports, a rests on the highest one.
-- ``<a, Near, b>``: the xy gap between their footprints' bounding boxes is below `NEAR_GAP`, and
-  neither is Stacked On the other.
+- ``<a, Near, b>``: the xy gap between their footprints' bounding boxes is under `NEAR_FRACTION` of
+  the smaller object's radius (half its larger side), and neither is Stacked On the other. The agent's
+  own measure, relative to the objects' size; the evaluation oracles use fixed distances of their own.
 - An object not seen from the top (fully covered) gets no edges: perception cannot say where it is.
+
+`detailed_relations_from` describes the same view in the agent's finer vocabulary: for each pair not
+in one stack, the direction of the alphabetically first object from the other (`ive.world.DIRECTIONS`,
+as the images show it) and a distance class, the gap relative to the smaller object's radius
+(`DISTANCE_CLASSES`: touching, close, apart; nothing beyond), e.g. ``<blue ring, To The Left Of
+(close), red round>``. `project` reads a detailed graph at a coarser resolution (`RESOLUTIONS`):
+stacks alone, Near at each class, directions without classes.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable
 
@@ -27,8 +36,8 @@ import numpy as np
 
 from ive.perception.geometry import ObjectGeometry, Perception, perceive
 from ive.perception.masks import dilate
-from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
-from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
+from ive.scene.graph import NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
+from ive.world import DEFAULT_WORKSPACE, DIRECTIONS, Observation, Workspace
 
 STACK_MIN_OVERLAP = 0.1
 """Share of the smaller footprint that the two footprints must share for a to be on b."""
@@ -42,8 +51,22 @@ BORDER_PIXELS = 2
 MIN_BORDER_PIXELS = 3
 """Fewest b pixels in that band to count as evidence of b's surface."""
 
-NEAR_GAP = 0.02
-"""Largest xy gap (m) between two footprints' bounding boxes for them to be Near."""
+NEAR_FRACTION = 0.3
+"""Two footprints are Near when their bounding boxes' gap is under this fraction of the smaller radius."""
+
+DISTANCE_CLASSES: tuple[tuple[str, float], ...] = (("touching", NEAR_FRACTION), ("close", 1.0), ("apart", 2.5))
+"""The agent's distance classes: (name, largest gap as a fraction of the smaller object's radius)."""
+
+DETAILED_RELATIONS = RelationVocabulary(
+    names=(STACKED_ON, NEAR, *DIRECTIONS, *(f"{d} ({c})" for d in DIRECTIONS for c, _ in DISTANCE_CLASSES)),
+    symmetric=frozenset({NEAR}),
+)
+"""The agent's vocabulary at every resolution: Stacked On, Near, the directions, and each direction with a
+distance class."""
+
+RESOLUTIONS = ("stacks", "touching", "close", "apart", "direction", "detail")
+"""How finely `project` reads a detailed graph: Stacked On only; Near up to each distance class; the
+direction of touching or close pairs without their class; everything."""
 
 
 def describe_relations(
@@ -64,9 +87,104 @@ def relations_from(perception: Perception, names: Iterable[str]) -> SceneGraph:
     stacked = {frozenset(e[::2]) for e in edges}
     for i, a in enumerate(seen):
         for b in seen[i + 1 :]:
-            if frozenset((a.name, b.name)) not in stacked and bbox_gap(a, b) < NEAR_GAP:
+            if frozenset((a.name, b.name)) not in stacked and gap_class(a, b) == DISTANCE_CLASSES[0][0]:
                 edges.append(Relation(a.name, NEAR, b.name))
     return SceneGraph(names, _drop_cycles(edges))
+
+
+def detailed_relations_from(perception: Perception, names: Iterable[str]) -> SceneGraph:
+    """The view in the agent's detailed vocabulary (`DETAILED_RELATIONS`; see the module docstring)."""
+    names = sorted(names)
+    seen = [perception.objects[n] for n in names if n in perception.objects and perception.objects[n].visible]
+    supports = {a.name: support_of(a, seen, perception) for a in seen}
+    edges = _drop_cycles([Relation(a, STACKED_ON, b) for a, b in supports.items() if b is not None])
+    stacked = {frozenset(e[::2]) for e in edges}
+    for i, a in enumerate(seen):  # `seen` is sorted by name: a is the pair's first object
+        for b in seen[i + 1 :]:
+            distance = gap_class(a, b)
+            if frozenset((a.name, b.name)) not in stacked and distance is not None:
+                direction = direction_of(a.mask_midpoint, b.mask_midpoint)
+                edges.append(Relation(a.name, f"{direction} ({distance})", b.name))
+    return SceneGraph(names, edges, DETAILED_RELATIONS)
+
+
+def gap_class(a: ObjectGeometry, b: ObjectGeometry) -> str | None:
+    """The distance class of two footprints' gap (`DISTANCE_CLASSES`), or None beyond the last."""
+    return distance_class(bbox_gap(a, b), min(a.radius, b.radius))
+
+
+def distance_class(gap: float, smaller_radius: float) -> str | None:
+    """The class of a gap (m) between objects whose smaller radius is `smaller_radius` (m)."""
+    for name, fraction in DISTANCE_CLASSES:
+        if gap < fraction * smaller_radius:
+            return name
+    return None
+
+
+def direction_of(a: tuple[float, float], b: tuple[float, float]) -> str:
+    """The direction of point a from point b along their larger offset (`ive.world.DIRECTIONS`)."""
+    offset = (a[0] - b[0], a[1] - b[1])
+    axis = 0 if abs(offset[0]) >= abs(offset[1]) else 1
+    sign = 1 if offset[axis] > 0 else -1
+    return _DIRECTION_OF[(axis, sign)]
+
+
+_DIRECTION_OF = {way: relation for relation, way in DIRECTIONS.items()}
+
+
+def project(graph: SceneGraph, resolution: str) -> SceneGraph:
+    """A detailed graph read at a coarser `resolution` (one of `RESOLUTIONS`; `detail` returns it as is).
+
+    Graphs without detailed relations (Stacked On and Near only) project as their Near is "touching".
+    """
+    if resolution == "detail":
+        return graph
+    return SceneGraph(graph.nodes, projected_edges(graph, resolution), DETAILED_RELATIONS)
+
+
+def projected_edges(graph: SceneGraph, resolution: str) -> tuple[Relation, ...]:
+    """The edges of `project(graph, resolution)`, sorted: a cheap hashable key of the projection (the nodes
+    stay those of `graph`)."""
+    if resolution == "detail":
+        return graph.edges
+    return projections(graph)[resolution]
+
+
+def projections(graph: SceneGraph) -> dict[str, tuple[Relation, ...]]:
+    """`projected_edges(graph, r)` for every resolution r of `RESOLUTIONS`, read in one pass over the edges."""
+    kept: dict[str, list[Relation]] = {resolution: [] for resolution in RESOLUTIONS[:-1]}
+    for edge in graph.edges:
+        for resolution, relation in _read_as(edge.relation):
+            kept[resolution].append(
+                edge if relation == edge.relation else Relation(edge.subject, relation, edge.object)
+            )
+    found = {resolution: tuple(sorted(edges)) for resolution, edges in kept.items()}
+    found["detail"] = graph.edges
+    return found
+
+
+_CLASS_RANK = {name: rank for rank, (name, _) in enumerate(DISTANCE_CLASSES)}
+
+
+@functools.cache
+def _read_as(relation: str) -> tuple[tuple[str, str], ...]:
+    """(resolution, the relation it reads as there) for each coarser resolution that keeps `relation`."""
+    if relation == STACKED_ON:
+        return tuple((resolution, STACKED_ON) for resolution in RESOLUTIONS[:-1])
+    direction, distance = _split(relation)
+    rank = _CLASS_RANK.get(distance)
+    if rank is None:
+        return ()
+    read = [(name, NEAR) for name, _ in DISTANCE_CLASSES[rank:]]
+    if direction and rank <= _CLASS_RANK["close"]:
+        read.append(("direction", direction))
+    return tuple(read)
+
+
+def _split(relation: str) -> tuple[str, str]:
+    """("To The Left Of", "close") of "To The Left Of (close)"; ("", "touching") of Near."""
+    direction, _, rest = relation.rpartition(" (")
+    return (direction, rest.rstrip(")")) if direction else ("", DISTANCE_CLASSES[0][0])
 
 
 def support_of(top: ObjectGeometry, candidates: Iterable[ObjectGeometry], perception: Perception) -> str | None:
