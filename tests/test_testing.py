@@ -410,11 +410,13 @@ def test_empty_and_null_content_arrive_as_empty_text(fake_server, reply):
     assert completion.text == "" and completion.usage == Usage(11, 3)
 
 
-def test_a_huge_reply_arrives_whole(fake_server):
+def test_a_huge_reply_arrives_cut_to_the_reply_cap(fake_server):
     fake_server.script(default=Reply.huge(200_000))
     completion = client(fake_server).complete(request())
-    assert len(completion.text) == 200_000 and completion.finish_reason == "length"
+    assert len(completion.text) == 32_768 and completion.finish_reason == "length"  # MAX_REPLY_CHARS
     assert completion.text.startswith("The scene holds many objects")
+    whole = client(fake_server, max_reply_chars=300_000).complete(request())
+    assert len(whole.text) == 200_000
 
 
 def test_a_reply_naming_ghost_objects_is_reasked_then_a_recorded_failure(fake_server):

@@ -142,7 +142,7 @@ def explore(
     from ive.methods import RunError, check_config, config_for, method_name, parse_method
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
-    from ive.methods.run import check_out
+    from ive.methods.run import check_models, check_out
     from ive.models.base import ModelError
     from ive.runs.config import ConfigError, ExploreConfig
     from ive.runs.recorder import CONFIG_FILE
@@ -193,6 +193,7 @@ def explore(
                 stem = method_name(config.agent).replace("@", "-").replace(":", "-").replace("/", "-")
                 target = Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{stem}"
         check_config(config)  # before the banner: a run that cannot start says so first, and creates nothing
+        check_models(config)
         _banner(config, target, resuming=resume is not None)
         with _progress(config.steps) as update:
             result = run_resume(target, update) if resume is not None else run_explore(config, target, update)

@@ -16,6 +16,7 @@ import base64
 import html
 import io
 import json
+import sqlite3
 import tempfile
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
@@ -46,7 +47,7 @@ from ive.compare import (
 from ive.methods import method_name
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE
-from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, StepRecord
+from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, RunStoreError, StepRecord
 from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics
 from ive.scene.graph import SceneGraphError, parse_recorded
 
@@ -60,7 +61,7 @@ TEXT_LIMIT = 4_000
 
 
 class ReportError(ValueError):
-    """A path that is neither a run directory nor a comparison directory."""
+    """A path that is neither a run directory nor a comparison directory, or a run whose store is damaged."""
 
 
 def write_report(path: Path, runs: bool = False) -> Path:
@@ -73,7 +74,12 @@ def write_report(path: Path, runs: bool = False) -> Path:
     if (path / COMPARISON_FILE).is_file():
         page = comparison_page(path, runs=runs)
     elif (path / STORE_FILE).is_file():
-        page = run_page(path)
+        try:
+            page = run_page(path)
+        except RunStoreError as error:
+            raise ReportError(str(error)) from None
+        except (sqlite3.DatabaseError, ValueError) as error:  # rows that do not read (a store damaged inside)
+            raise ReportError(f"{path / STORE_FILE} is damaged: {error}") from None
     else:
         raise ReportError(
             f"{path} is neither a run directory (no {STORE_FILE}) nor a comparison directory (no {COMPARISON_FILE})"
@@ -293,6 +299,8 @@ def _run_summary(run: _Run) -> list[str]:
         ("episodes", m.get("episodes")),
         ("failed skills", m.get("failures")),
         ("model calls", m.get("model_calls", 0)),
+        ("failed model calls", m.get("failed_model_calls", 0)),
+        ("fallback cycles (no usable plan)", m.get("model_fallback_cycles", 0)),
         ("tokens (prompt + completion)", f"{m.get('prompt_tokens', 0):,} + {m.get('completion_tokens', 0):,}"),
         ("cost (USD)", "–" if cost is None else f"{cost:.4f}"),
         ("s / interaction", _number(m.get("seconds_per_interaction"))),

@@ -7,6 +7,9 @@ Two protocols, and the plain data types they exchange:
 - `GroundTruth`: a `Robot` that can also be reset to a seeded layout and measured (object poses,
   the evaluation scene graph), which is what a run records and evaluates. Only the run recorder
   reads it; the agent never does.
+- `RestorableWorld`: a `GroundTruth` that can also save its exact state and be put back in it, which
+  is what makes a resumed run continue exactly as an uninterrupted one would (optional: a world
+  without it still runs and resumes, from recorded poses, approximately).
 
 Nothing here knows about PyBullet, models or agents, so the agent and the action tools can drive
 either kind of world without change.
@@ -300,7 +303,8 @@ class GroundTruth(Robot, Protocol):
     - ``close()``: release what the world holds (a physics server, a connection).
 
     `ive.sim.TabletopEnv` implements it; so can another simulator (VimaBench, say) or a real cell
-    with a motion-capture system. `ive.testing.check_robot` exercises an implementation.
+    with a motion-capture system. `ive.testing.check_robot` exercises an implementation. A world that
+    can also save and restore its exact state implements `RestorableWorld` too.
     """
 
     @property
@@ -315,3 +319,21 @@ class GroundTruth(Robot, Protocol):
     def restore_poses(self, poses: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> None: ...
 
     def close(self) -> None: ...
+
+
+@runtime_checkable
+class RestorableWorld(GroundTruth, Protocol):
+    """A `GroundTruth` whose exact state can be saved and put back: what makes `--resume` exact.
+
+    - ``save_state()``: the world's state now, as bytes a run store keeps beside each interaction.
+    - ``restore_state(state)``: put the world exactly (bit for bit, velocities and whatever else decides
+      what the next action does) where it was when `state` was saved; raises ValueError for a state it
+      cannot restore exactly, so the caller can fall back to `restore_poses`.
+
+    `ive.sim.TabletopEnv` saves its layout seed and the commands since (restoring re-runs them, since
+    PyBullet's own snapshots do not reproduce the next primitive); a real robot cannot implement it.
+    """
+
+    def save_state(self) -> bytes: ...
+
+    def restore_state(self, state: bytes) -> None: ...

@@ -3,15 +3,20 @@
 Shared by the VLM-backed Describer, Explorer and Verifier. It knows the `ChatModel` protocol and
 the reply parsers' `ReplyParseError`, and nothing of what the modules ask or how replies are read.
 
-Accounting: every request becomes one `ModelCall` (request, completion, error, problems). The
-calls of the latest `ask` are in `Conversation.last_calls` (also when it failed), each one is
-passed to `on_call` as soon as it is made, and a failure carries them in `ModuleFailed.calls`.
+Accounting: every request becomes one `ModelCall` (request, completion, error, problems); one whose
+backend raised is a `FailedModelCall`, which keeps the seconds it took. The calls of the latest
+`ask` are in `Conversation.last_calls` (also when it failed), each one is passed to `on_call` as soon
+as it is made, and a failure carries them in `ModuleFailed.calls`.
+
+A reply longer than `max_reply_chars` is cut before it is parsed, recorded or quoted back in a re-ask,
+so an endless reply cannot grow the requests that follow it.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 from ive.models.base import ChatModel, ChatRequest, Completion, ImagePart, Message, ModelError
@@ -27,6 +32,16 @@ Parse = Callable[[str], tuple[T, tuple[str, ...]]]
 
 OnCall = Callable[[ModelCall], None]
 
+MAX_REPLY_CHARS = 32_768
+"""Replies are cut to this many characters (the OpenAI-compatible backend's own cap, for every backend)."""
+
+
+@dataclass(frozen=True)
+class FailedModelCall(ModelCall):
+    """A call whose backend raised (no completion): `latency_s` is how long it took, retries and waits included."""
+
+    latency_s: float = 0.0
+
 
 @dataclass
 class Conversation:
@@ -38,6 +53,7 @@ class Conversation:
         max_reasks: re-asks after an unusable reply, so at most ``1 + max_reasks`` requests per ask.
         temperature, max_tokens, grammar: sent with every request.
         on_call: called with each `ModelCall` as soon as it is made (for a run store), or None.
+        max_reply_chars: a longer reply is cut to this many characters before anything reads it.
     """
 
     model: ChatModel
@@ -47,11 +63,14 @@ class Conversation:
     max_tokens: int = 2048
     grammar: str | None = None
     on_call: OnCall | None = None
+    max_reply_chars: int = MAX_REPLY_CHARS
     last_calls: tuple[ModelCall, ...] = field(default=(), init=False)
 
     def __post_init__(self) -> None:
         if self.max_reasks < 0:
             raise ValueError(f"max_reasks must be >= 0, got {self.max_reasks}")
+        if self.max_reply_chars < 1:
+            raise ValueError(f"max_reply_chars must be at least 1, got {self.max_reply_chars}")
 
     def request(self, messages: tuple[Message, ...]) -> ChatRequest:
         return ChatRequest(messages, self.temperature, self.max_tokens, self.grammar, self.module)
@@ -87,11 +106,19 @@ class Conversation:
         )
 
     def _complete(self, request: ChatRequest, attempt: int) -> Completion:
+        started = time.perf_counter()
         try:
-            return self.model.complete(request)
+            completion = self.model.complete(request)
         except ModelError as error:
-            self._record(ModelCall(self.module, attempt, request, None, error=f"model error: {error}"))
+            latency = getattr(error, "latency_s", None)
+            latency = float(latency) if isinstance(latency, int | float) else time.perf_counter() - started
+            self._record(
+                FailedModelCall(self.module, attempt, request, None, f"model error: {error}", latency_s=latency)
+            )
             raise ModuleFailed(self.module, f"the model failed: {error}", self.last_calls) from error
+        if len(completion.text) > self.max_reply_chars:
+            completion = replace(completion, text=completion.text[: self.max_reply_chars], finish_reason="length")
+        return completion
 
     def _record(self, call: ModelCall) -> None:
         self.last_calls = (*self.last_calls, call)

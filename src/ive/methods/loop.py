@@ -5,18 +5,29 @@ N, h, tau, replans, memory, verifier); the random tool selector and the rule-bas
 explorers of the same loop. `build_loop` wires the modules a config names over a world; `LoopSession`
 runs it, records every interaction and rebuilds the agent's knowledge on resume.
 
-Resuming feeds every recorded interaction to the agent again (memory, effect model, recent history),
-puts the objects back where the last interaction left them, and goes on with a new cycle: a cycle
-interrupted part-way is cut short there, never replayed. Per-interaction seeds (explorer and tools
-reseeded from `(seed, step)`) keep a resumed run reproducible.
+Resuming continues exactly as the uninterrupted run would have. The agent is fed every recorded
+interaction again, in the order it first learnt them (memory, effect model, recent history); the world
+is restored from the exact state saved with the last interaction (`ive.world.RestorableWorld`; a world
+without one gets the recorded poses, which is close, not exact); the agent's scene is the graph it had
+then (no new describe call); a cycle interrupted part-way executes the rest of its plan with the
+tools' random generator as it was; the explorer, the tools and the fallback are reseeded from
+`(seed, step)` anyway; and the run's model cache is cut back to the calls the store kept
+(`CachedChatModel.resume_after`), so a resumed live run replays like an uninterrupted one.
+
+A run stops (`RunError`) when a module produced nothing usable in `LoopAgent.max_failed_cycles`
+cycles in a row (a model that never answers usably must not look like a run that explored), and
+when a replay diverges from its recording, before the fallback's interaction is written.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+import logging
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
+
+import numpy as np
 
 from ive.agent.baselines import RandomExplorer, RuleExplorer
 from ive.agent.loop import CyclePlan, ExplorationLoop, Interaction, LoopConfig
@@ -27,19 +38,22 @@ from ive.agent.symbolic import (
     SymbolicVerifier,
     ToolFeasibility,
 )
-from ive.agent.types import Explorer, ModelCall
+from ive.agent.types import Explorer, ModelCall, ModuleFailed, RecordsCalls
 from ive.models.accounting import ModelCallRecord
 from ive.models.base import ChatModel
+from ive.perception import DETAILED_RELATIONS as AGENT_RELATIONS
 from ive.runs.config import AgentConfig, ConfigError, check_count, check_number, register_agent_config
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
-from ive.runs.store import CallRecord, CycleRecord
-from ive.scene.graph import parse_recorded
+from ive.runs.store import CallRecord, CycleRecord, StepRecord
+from ive.scene.graph import RelationVocabulary, SceneGraph, SceneGraphError, parse_recorded
 from ive.scene.memory import Memory
-from ive.tools import PAPER_TOOLS, ActionTools, SkillOutcome, ToolBox, known_tools, tool_box
+from ive.tools import PAPER_TOOLS, ActionTools, Skill, SkillOutcome, ToolBox, known_tools, tool_box
 from ive.world import GroundTruth, Workspace
 
 from .registry import RunContext
 from .run import RunError
+
+logger = logging.getLogger(__name__)
 
 EXPLORERS = ("auto", "symbolic", "vlm", "rule", "random")
 """`auto` is `vlm` when a model is configured and `symbolic` otherwise; `rule` is the rule-based
@@ -49,7 +63,16 @@ VLM_REPLANS = 2
 SYMBOLIC_REPLANS = 10
 MAX_EMPTY_CYCLES = 5
 """Consecutive cycles that execute nothing (every plan unusable) before the run stops with an error."""
+MAX_FAILED_CYCLES = 3
+"""`LoopAgent.max_failed_cycles`' default: consecutive cycles in which a module produced nothing usable."""
+MODEL_TIMEOUT_S = 60.0
+MODEL_RETRIES = 2
+"""`LoopAgent.model_timeout` and `model_retries`' defaults: a server that hangs costs at most
+``60 s x (1 + 2)`` per request."""
 MODEL_CACHE_FILE = "model_cache.sqlite"
+REPLAY_MISS = "model error: replay miss"
+"""How a call's error starts when a replay had no recording for its request."""
+MODULES = ("describer", "explorer", "verifier")
 
 ExplorerFactory = Callable[[Sequence[str], ToolBox, int], Explorer]
 """Builds an Explorer of a method's own from the scene's objects, the run's tool box and its seed."""
@@ -75,6 +98,11 @@ class LoopAgent(AgentConfig):
             from the Verifier's NO).
         use_memory: False for the w/o-memory ablation.
         use_verifier: False for the w/o-verifier ablation.
+        max_failed_cycles: K: the run stops with an error naming the module, the backend and the last
+            error after K cycles in a row in which a module produced nothing usable (every call of it
+            failed or was unusable), instead of exploring on the fallback alone.
+        model_timeout: seconds one model request may take (servers only; `--timeout`).
+        model_retries: further attempts after a transient failure of a request (servers only; `--retries`).
     """
 
     kind: ClassVar[str] = "loop"
@@ -89,6 +117,9 @@ class LoopAgent(AgentConfig):
     max_replans: int | None = None
     use_memory: bool = True
     use_verifier: bool = True
+    max_failed_cycles: int = MAX_FAILED_CYCLES
+    model_timeout: float = MODEL_TIMEOUT_S
+    model_retries: int = MODEL_RETRIES
 
     def __post_init__(self) -> None:
         if self.explorer not in EXPLORERS:
@@ -106,10 +137,16 @@ class LoopAgent(AgentConfig):
         if self.max_replans is not None:
             check_count("max_replans", self.max_replans, 0, 100)
         check_number("tau", self.tau, positive=True)
+        check_count("max_failed_cycles", self.max_failed_cycles, 1, 1000)
+        check_number("model_timeout", self.model_timeout, positive=True)
+        if self.model_timeout > 3600:
+            raise ConfigError(f"model_timeout must be at most 3600 s, got {self.model_timeout}")
+        check_count("model_retries", self.model_retries, 0, 20)
 
     def check(self, given: frozenset[str] = frozenset()) -> None:
         """What is checked before a run starts and not at construction: the tools exist (unless a tool
-        box is ``given``), the model spec reads (`ive.models.parse_spec`; unless ``models`` are given)."""
+        box is ``given``), the model spec reads (`ive.models.parse_spec`; unless ``models`` are given).
+        Whether its backend can be set up on this machine is `ive.methods.run.check_models`' business."""
         unknown = [t for t in self.tools if t not in known_tools()]
         if unknown and "tools" not in given:
             raise ConfigError(f"unknown tools {', '.join(unknown)}; known: {', '.join(known_tools())}")
@@ -180,9 +217,10 @@ def build_loop(
         use_verifier=agent.use_verifier,
     )
     effects = SkillEffectModel(box)
-    describer, verifier, vlm_explorer = _vlm_modules(agent, chosen, objects, box, world.workspace)
+    detailed = name != "vlm"  # the offline reasoner reads the agent's finer relations; a VLM is prompted with its own
+    describer, verifier, vlm_explorer = _vlm_modules(agent, chosen, objects, box, world.workspace, detailed)
+    feasible = ToolFeasibility(actions.plan, world.workspace)
     if verifier is None:
-        feasible = ToolFeasibility(actions.plan, world.workspace)
         verifier = SymbolicVerifier(effects, workspace=world.workspace, feasible=feasible)
     if explorer is not None:
         chosen_explorer = explorer(objects, box, seed)
@@ -200,6 +238,7 @@ def build_loop(
             lookahead=agent.lookahead,
             seed=seed,
             workspace=world.workspace,
+            feasible=feasible,
         )
     return ExplorationLoop(world, describer, chosen_explorer, verifier, actions, memory, loop_config, effects, seed)
 
@@ -217,14 +256,16 @@ def _models_of(
         return {"describer": models, "explorer": models, "verifier": models}
     if agent.model is None:
         return {}
-    model = open_model(agent.model, out)
+    model = open_model(agent.model, out, timeout=agent.model_timeout, retries=agent.model_retries)
     return {"describer": model, "explorer": model, "verifier": model}
 
 
-def _vlm_modules(agent: LoopAgent, models: Mapping[str, ChatModel], objects, box: ToolBox, workspace: Workspace):
-    """The VLM describer, verifier and explorer over `models`: the perception describer where no model
-    describes, None for a module without a model."""
-    describer = PerceptionDescriber(objects, workspace)
+def _vlm_modules(
+    agent: LoopAgent, models: Mapping[str, ChatModel], objects, box: ToolBox, workspace: Workspace, detailed: bool
+):
+    """The VLM describer, verifier and explorer over `models`: the perception describer (`detailed` or
+    not) where no model describes, None for a module without a model."""
+    describer = PerceptionDescriber(objects, workspace, detailed=detailed)
     if not models:
         return describer, None, None
     from ive.agent import VLMDescriber, VLMExplorer, VLMVerifier
@@ -251,18 +292,45 @@ def _vlm_modules(agent: LoopAgent, models: Mapping[str, ChatModel], objects, box
     return describer, verifier, explorer
 
 
-def open_model(spec: str, out: Path | None) -> ChatModel:
-    """The model backend of `spec`; live backends record every call into the run's cache."""
+def open_model(spec: str, out: Path | None, *, timeout: float | None = None, retries: int | None = None) -> ChatModel:
+    """The model backend of `spec` (with a request `timeout` and `retries` where the backend takes them);
+    live backends record every call into the run's cache."""
     from ive.models import CachedChatModel, from_spec, parse_spec
+    from ive.models.specs import connection_options
 
     parsed = parse_spec(spec)
-    model = from_spec(parsed)
+    model = from_spec(parsed, **connection_options(parsed, timeout=timeout, retries=retries))
     if parsed.kind == "replay" or out is None:
         return model
     return CachedChatModel(model, out / MODEL_CACHE_FILE, mode="record")
 
 
 # --- the session ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Unfinished:
+    """A cycle the interrupted process left part-way: its number, the skills of its plan still to execute
+    (from interaction `step` on), its record, and the tools' random generator state after its last
+    interaction."""
+
+    cycle: int
+    step: int
+    skills: tuple[Skill, ...]
+    record: dict[str, Any]
+    tools_rng: dict[str, Any]
+
+
+class _Diverged(Exception):
+    """A replay asked for a request its recording lacks; raised before the interaction is recorded.
+
+    `calls` are the interaction's calls (with no step: it is not recorded), `plan` its cycle's record.
+    """
+
+    def __init__(self, message: str, calls: Sequence[CallRecord], plan: dict[str, Any] | None) -> None:
+        super().__init__(message)
+        self.calls = tuple(replace(c, step=None) for c in calls)
+        self.plan = plan
 
 
 class LoopSession:
@@ -280,64 +348,199 @@ class LoopSession:
         self.store = context.store
         self.world = context.world
         self.recorder = context.recorder
-        self.memory = Memory()
+        self.memory = Memory(relations=AGENT_RELATIONS)  # every vocabulary a describer of the loop writes
+        models = context.models
+        self._opened: ChatModel | None = None
+        if models is None and self.agent.model is not None:
+            agent = self.agent
+            self._opened = open_model(
+                agent.model, context.out, timeout=agent.model_timeout, retries=agent.model_retries
+            )
+            models = self._opened
+        self.backend = self.agent.model or _models_label(models)
+        """How the stop message names the model backend (the config's spec, or the names of models passed in)."""
         self.loop = build_loop(
-            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools, context.models, explorer
+            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools, models, explorer
         )
+        self.exact_resume = True
+        """False once a resume could not continue exactly (a world that saves no state, an old store)."""
+        self._unfinished: _Unfinished | None = None
+        self._vocabulary: RelationVocabulary | None = None
+        self._failed_cycles = 0
+        self._empty_cycles = 0
 
     def __enter__(self) -> LoopSession:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        pass
+        close = getattr(self._opened, "close", None)
+        if callable(close):
+            close()
 
     # --- resuming ----------------------------------------------------------------------------
 
     def restore(self) -> None:
-        """Rebuild the agent's knowledge from the store and put the world back where it was left."""
-        objects = self.world.objects
-        tools = self.loop.tools.tools
+        """Rebuild the agent's knowledge from the store, put the world (and the agent's view of it) back
+        exactly where the last interaction left them, and find the cycle it left part-way, if any."""
         steps = list(self.store.steps())
-        for episode in self.store.episodes():
-            if episode.agent_graph and (not steps or episode.first_step <= steps[-1].step):
-                self.loop.remember_start(parse_recorded(episode.agent_graph, objects))
+        cycles = list(self.store.cycles())
+        self._vocabulary = self._describer_vocabulary()
+        self._relearn(steps)
+        for cycle in cycles[-self.agent.history :]:
+            self.loop.history.actions.append(self._skills(cycle.record.get("executed", []), cycle.first_step))
+        self._cut_model_cache()
+        done = len(steps)
+        if not done or done % self.config.episode_length == 0:
+            self._count_cycles(cycles, ())
+            return  # the next cycle begins a new episode from its seeded layout
+        last = steps[-1]
+        snapshot = self.store.snapshot()
+        if snapshot is not None and snapshot.step != last.step:
+            snapshot = None
+        episode = (done - 1) // self.config.episode_length
+        if not put_world_back(self.world, self.config.seed, episode, last.poses, snapshot and snapshot.world):
+            self._inexact(done, "from the recorded poses: no exact state of the world was saved")
+        if last.agent_graph:  # the graph the agent carried into its next cycle, and the view of the world now
+            self.loop._current = self._graph(last.agent_graph)
+            self.loop._observation = self.world.observe()
+        else:
+            self.loop.forget_scene()
+        self._unfinished = self._unfinished_cycle(cycles, steps, snapshot.agent if snapshot is not None else None)
+        self._count_cycles(cycles, (self._unfinished.cycle,) if self._unfinished is not None else ())
+
+    def _inexact(self, step: int, why: str) -> None:
+        """Say (a warning, and the store's meta ``inexact_resumes``) that this resume is not exact, and why."""
+        self.exact_resume = False
+        logger.warning(
+            "resuming %s at interaction %d %s; the run goes on, but not as it would have", self.context.out, step, why
+        )
+        earlier = self.store.get_meta("inexact_resumes", [])
+        self.store.set_meta("inexact_resumes", [*earlier, {"step": step, "why": why}])
+
+    def _relearn(self, steps: Sequence[StepRecord]) -> None:
+        """Feed the recorded interactions to the agent in the order it learnt them: each episode's first
+        graph just before that episode's first interaction."""
+        starts = {e.episode: e for e in self.store.episodes()}
+        started: set[int] = set()
         for step in steps:
-            parsed = tools.parse(step.skill, objects)
+            if step.episode not in started:
+                started.add(step.episode)
+                episode = starts.get(step.episode)
+                if episode is not None and episode.agent_graph:
+                    self.loop.remember_start(self._graph(episode.agent_graph))
+            skill = self._skills([step.skill], step.step)[0]
+            before = self._graph(step.agent_before)
+            after = self._graph(step.agent_graph)
+            self.loop.learn(before, skill, after, step.succeeded, step.outcome.get("message", ""))
+
+    def _graph(self, text: str) -> SceneGraph:
+        """A recorded agent graph read back as the agent had it: in its describer's relation vocabulary (the
+        very object: modules may tell vocabularies apart by identity), else in the one the text uses."""
+        if self._vocabulary is not None:
+            try:
+                return SceneGraph.parse(text, self.world.objects, self._vocabulary)
+            except SceneGraphError:
+                pass
+        return parse_recorded(text, self.world.objects)
+
+    def _describer_vocabulary(self) -> RelationVocabulary | None:
+        """The relation vocabulary the describer writes: its `relations`, or (for one that calls no model)
+        that of a graph it describes now."""
+        describer = self.loop.describer
+        vocabulary = getattr(describer, "relations", None)
+        if isinstance(vocabulary, RelationVocabulary):
+            return vocabulary
+        if isinstance(describer, RecordsCalls):
+            return None  # describing would be a model call the uninterrupted run never made
+        try:
+            return describer.describe(self.world.observe()).relations
+        except ModuleFailed:
+            return None
+
+    def _skills(self, texts: Iterable[str], step: int) -> tuple[Skill, ...]:
+        """The recorded skills `texts`, read with the run's tools; RunError for one that does not read."""
+        tools = self.loop.tools.tools
+        skills = []
+        for text in texts:
+            parsed = tools.parse(text, self.world.objects)
             if not parsed.skills:
                 problem = parsed.errors[0].message if parsed.errors else "no skill in it"
                 raise RunError(
-                    f"cannot resume: step {step.step}'s skill {step.skill!r} does not read with the run's tools "
+                    f"cannot resume: step {step}'s skill {text!r} does not read with the run's tools "
                     f"({problem}); is the plugin that registers its tool imported?"
                 )
-            before = parse_recorded(step.agent_before, objects)
-            after = parse_recorded(step.agent_graph, objects)
-            self.loop.learn(before, parsed.skills[0], after, step.succeeded, step.outcome.get("message", ""))
-        for cycle in list(self.store.cycles())[-self.agent.history :]:
-            executed = tools.parse("\n".join(cycle.record.get("executed", [])), objects)
-            self.loop.history.actions.append(executed.skills)
-        done = len(steps)
-        if done and done % self.config.episode_length:
-            episode = (done - 1) // self.config.episode_length
-            put_world_back(self.world, self.config.seed, episode, steps[-1].poses)
-            self.loop.forget_scene()
+            skills.append(parsed.skills[0])
+        return tuple(skills)
+
+    def _unfinished_cycle(
+        self, cycles: Sequence[CycleRecord], steps: Sequence[StepRecord], agent_state: Mapping[str, Any] | None
+    ) -> _Unfinished | None:
+        """The last cycle, when the process was killed before it executed all it would have: its record has
+        no timings yet, its last interaction did not end the plan (a failure does) and skills within its
+        budget remain."""
+        last = steps[-1]
+        if not cycles or cycles[-1].cycle != last.cycle or "seconds" in cycles[-1].record:
+            return None
+        cycle = cycles[-1]
+        first = cycle.first_step
+        budget = min(self.config.episode_length - first % self.config.episode_length, self.config.steps - first)
+        planned = list(cycle.record.get("executed", []))[:budget]
+        executed = sum(1 for s in steps if s.cycle == cycle.cycle)
+        if executed >= len(planned) or (not last.succeeded and self.loop.config.stop_on_failure):
+            return None
+        rng = (agent_state or {}).get("tools_rng")
+        if not isinstance(rng, dict):
+            self._inexact(len(steps), f"with cycle {cycle.cycle} cut short: its tools' random state was not saved")
+            return None
+        skills = self._skills(planned[executed:], last.step + 1)
+        return _Unfinished(cycle.cycle, last.step + 1, skills, cycle.record, rng)
+
+    def _cut_model_cache(self) -> None:
+        """Cut the run's own model cache back to the answered calls its store holds
+        (`CachedChatModel.resume_after`): a replay of the resumed run then finds what the run used."""
+        from ive.models.cache import CachedChatModel
+
+        cache = self._opened
+        if not isinstance(cache, CachedChatModel):
+            return
+        if cache.mode == "record" and cache.path != self.context.out / MODEL_CACHE_FILE:
+            return
+        answered = sum(1 for call in self.store.model_calls() if call.model)
+        dropped = cache.resume_after(answered)
+        if cache.mode == "record" and dropped:
+            logger.info("dropped %d model calls recorded after the last stored interaction", dropped)
+
+    def _count_cycles(self, cycles: Sequence[CycleRecord], skip: Sequence[int]) -> None:
+        """The counters `run` stops on, as the uninterrupted run had them after the cycles in the store
+        (`skip`: a cycle still to finish, counted when it ends)."""
+        calls: dict[int, list[tuple[str, str]]] = {}
+        for call in self.store.model_calls():
+            calls.setdefault(call.cycle, []).append((call.module, call.error))
+        for cycle in cycles:
+            if cycle.cycle in skip:
+                continue
+            self._empty_cycles = 0 if cycle.record.get("executed") else self._empty_cycles + 1
+            self._failed_cycles = self._failed_cycles + 1 if _failed_modules(calls.get(cycle.cycle, [])) else 0
 
     # --- running -------------------------------------------------------------------------------
 
     def run(self, on_progress: OnProgress | None = None) -> None:
         config = self.config
-        step = self.recorder.steps_done
-        empty_cycles = 0
         if on_progress:
             on_progress(self.recorder.progress())
+        if self._unfinished is not None:
+            unfinished, self._unfinished = self._unfinished, None
+            self._finish_cycle(unfinished, on_progress)
+        step = self.recorder.steps_done
         while step < config.steps:
             if step % config.episode_length == 0:
                 self._begin_episode(step)
             budget = min(config.episode_length - step % config.episode_length, config.steps - step)
             plan = self._cycle(step, budget, on_progress)
-            empty_cycles = 0 if plan.skills else empty_cycles + 1
-            if empty_cycles >= MAX_EMPTY_CYCLES:
+            self._empty_cycles = 0 if plan.skills else self._empty_cycles + 1
+            if self._empty_cycles >= MAX_EMPTY_CYCLES:
                 raise RunError(
-                    f"{empty_cycles} cycles in a row produced nothing to execute (last attempts: "
+                    f"{self._empty_cycles} cycles in a row produced nothing to execute (last attempts: "
                     f"{[a.error for a in plan.attempts]}); the run store keeps every attempt and model call"
                 )
             step = self.recorder.steps_done
@@ -348,31 +551,26 @@ class LoopSession:
         cycle = store.next_cycle()
         before = dict(self.loop.timings.seconds)
         recorded = False  # whether an interaction (and so the cycle with it) is in the store
-        errors: list[str] = []
+        made: list[tuple[str, str]] = []  # (module, error) of every call of the cycle
 
         def on_interaction(interaction: Interaction, plan: CyclePlan) -> None:
             nonlocal recorded
             first = not recorded
-            calls = [*(plan.calls if first else ()), *interaction.calls]
-            errors.extend(c.error for c in calls)
-            self.recorder.record(
-                step=interaction.index,
-                cycle=cycle,
-                skill=str(interaction.skill),
-                outcome=outcome_record(interaction.outcome),
-                succeeded=interaction.outcome.succeeded,
-                action=action_key(interaction.outcome, self.world.workspace),
-                observation=interaction.observation,
-                agent_before=interaction.before,
-                agent_after=interaction.after,
-                new_cycle=plan.to_dict() if first else None,
-                calls=[call_record(c, cycle, interaction.index) for c in calls],
-            )
+            made_now = (*(plan.calls if first else ()), *interaction.calls)
+            calls = [call_record(c, cycle, interaction.index) for c in made_now]
+            self._record(interaction, cycle, plan.to_dict() if first else None, calls, on_progress)
             recorded = True
-            if on_progress:
-                on_progress(self.recorder.progress())
+            made.extend((c.module, c.error) for c in calls)
 
-        plan = self.loop.cycle(budget, on_interaction, step)
+        try:
+            plan = self.loop.cycle(budget, on_interaction, step)
+        except _Diverged as diverged:
+            if recorded:
+                store.add_calls(diverged.calls)
+            else:
+                record = {**(diverged.plan or {}), "source": "replay diverged"}
+                store.record_cycle(CycleRecord(cycle, step, record), diverged.calls)
+            raise RunError(str(diverged)) from None
         seconds = {k: v - before.get(k, 0.0) for k, v in self.loop.timings.seconds.items()}
         record = {**plan.to_dict(), "seconds": seconds}
         if recorded:
@@ -380,11 +578,95 @@ class LoopSession:
         else:
             calls = [call_record(c, cycle, None) for c in plan.calls]
             store.record_cycle(CycleRecord(cycle, step, record), calls)
-            errors.extend(c.error for c in plan.calls)
-        misses = [e for e in errors if e.startswith("model error: replay miss")]
-        if misses:
-            raise RunError(f"the replay diverged from its recording ({misses[0].removeprefix('model error: ')})")
+            made.extend((c.module, c.error) for c in calls)
+            misses = [c.error for c in calls if c.error.startswith(REPLAY_MISS)]
+            if misses:
+                raise RunError(_diverged_message(misses[0]))
+        self._check_models(made)
         return plan
+
+    def _record(
+        self,
+        interaction: Interaction,
+        cycle: int,
+        new_cycle: dict[str, Any] | None,
+        calls: Sequence[CallRecord],
+        on_progress: OnProgress | None,
+    ) -> None:
+        """Record one interaction with its calls and the tools' generator state, unless one of its calls
+        missed its replay: then `_Diverged`, and nothing of the interaction is written."""
+        misses = [c.error for c in calls if c.error.startswith(REPLAY_MISS)]
+        if misses:
+            raise _Diverged(_diverged_message(misses[0]), calls, new_cycle)
+        self.recorder.record(
+            step=interaction.index,
+            cycle=cycle,
+            skill=str(interaction.skill),
+            outcome=outcome_record(interaction.outcome),
+            succeeded=interaction.outcome.succeeded,
+            action=action_key(interaction.outcome, self.world.workspace),
+            observation=interaction.observation,
+            agent_before=interaction.before,
+            agent_after=interaction.after,
+            new_cycle=new_cycle,
+            calls=calls,
+            agent_state={"tools_rng": self.loop.tools.rng.bit_generator.state},
+        )
+        if on_progress:
+            on_progress(self.recorder.progress())
+
+    def _finish_cycle(self, unfinished: _Unfinished, on_progress: OnProgress | None) -> None:
+        """Execute the rest of the plan of the cycle the interrupted process left part-way, as
+        `ExplorationLoop.cycle` would have: skill, observe, describe, learn, record, stop at a failure."""
+        loop = self.loop
+        rng = np.random.default_rng()
+        rng.bit_generator.state = unfinished.tools_rng
+        loop.tools.rng = rng
+        observation, before = loop.observe()
+        timings = dict(loop.timings.seconds)
+        made = [(c.module, c.error) for c in self.store.model_calls() if c.cycle == unfinished.cycle]
+        for offset, skill in enumerate(unfinished.skills):
+            with loop.timings.measure("execute"):
+                outcome = loop.tools.execute(skill)
+                observation = loop.robot.observe()
+            with loop.timings.measure("describe"):
+                after = loop._describe(observation, fallback=before)
+            with loop.timings.measure("learn"):
+                loop.learn(before, skill, after, outcome.succeeded, outcome.message)
+            index = unfinished.step + offset
+            interaction = Interaction(index, skill, before, after, outcome, observation, tuple(loop._take_calls()))
+            calls = [call_record(c, unfinished.cycle, index) for c in interaction.calls]
+            try:
+                self._record(interaction, unfinished.cycle, None, calls, on_progress)
+            except _Diverged as diverged:
+                self.store.add_calls(diverged.calls)
+                raise RunError(str(diverged)) from None
+            made.extend((c.module, c.error) for c in calls)
+            before = after
+            if not outcome.succeeded and loop.config.stop_on_failure:
+                break
+        loop._observation, loop._current = observation, before
+        seconds = {k: v - timings.get(k, 0.0) for k, v in loop.timings.seconds.items()}
+        self.store.update_cycle(unfinished.cycle, {**unfinished.record, "seconds": seconds})
+        self._empty_cycles = 0
+        self._check_models(made)
+
+    def _check_models(self, calls: Sequence[tuple[str, str]]) -> None:
+        """Count a cycle in which a module produced nothing usable (`calls`: its (module, error) pairs);
+        RunError naming the module, the backend and the last error after `max_failed_cycles` in a row."""
+        failed = _failed_modules(calls)
+        self._failed_cycles = self._failed_cycles + 1 if failed else 0
+        if not failed or self._failed_cycles < self.agent.max_failed_cycles:
+            return
+        modules = " and ".join(f"the {m}" for m in failed)
+        last = next(error for module, error in reversed(calls) if module in failed and error)
+        if len(last) > 400:
+            last = last[:400] + "..."
+        raise RunError(
+            f"{modules} produced nothing usable in {self._failed_cycles} cycles in a row (model "
+            f"{self.backend or '?'}); last error: {last} (every call is in the run store; check the model server, "
+            "or raise --max-failed-cycles)"
+        )
 
     def _begin_episode(self, step: int) -> None:
         episode = step // self.config.episode_length
@@ -394,6 +676,29 @@ class LoopSession:
         _, graph = self.loop.observe()
         self.loop.remember_start(graph)
         self.recorder.begin_episode(episode, seed, step, graph)
+
+
+def _failed_modules(calls: Sequence[tuple[str, str]]) -> list[str]:
+    """The modules (in the loop's order) that made calls in a cycle and got nothing usable from any."""
+    usable: dict[str, bool] = {}
+    for module, error in calls:
+        usable[module] = usable.get(module, False) or not error
+    order = {m: i for i, m in enumerate(MODULES)}
+    return sorted((m for m, ok in usable.items() if not ok), key=lambda m: order.get(m, len(order)))
+
+
+def _diverged_message(error: str) -> str:
+    what = error.removeprefix("model error: ")
+    return f"the replay diverged from its recording ({what}); nothing of this interaction was recorded"
+
+
+def _models_label(models: ChatModel | Mapping[str, ChatModel] | None) -> str:
+    """How the stop message names models passed in: by their names."""
+    if models is None:
+        return ""
+    if isinstance(models, Mapping):
+        return ", ".join(f"{module} {getattr(m, 'name', m)}" for module, m in models.items())
+    return str(getattr(models, "name", models))
 
 
 # --- records ----------------------------------------------------------------------------------
@@ -421,5 +726,10 @@ def outcome_record(outcome: SkillOutcome) -> dict[str, Any]:
 
 
 def call_record(call: ModelCall, cycle: int, step: int | None) -> CallRecord:
-    """One model call as the store accounts it: prompt text, image hashes, reply, tokens, latency, cost."""
-    return CallRecord.at(ModelCallRecord.of(call), cycle, step)
+    """One model call as the store accounts it: prompt text, image hashes, reply, tokens, latency, cost
+    (a failed call's latency too: `ive.agent.conversation.FailedModelCall`)."""
+    record = ModelCallRecord.of(call)
+    latency = getattr(call, "latency_s", None)
+    if call.completion is None and isinstance(latency, int | float):
+        record = replace(record, latency_s=float(latency))
+    return CallRecord.at(record, cycle, step)

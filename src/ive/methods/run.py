@@ -1,14 +1,18 @@
 """`explore` and `resume`: turn a config (and any objects the caller passes) into a recorded run.
 
 `explore(config, out)` starts a run directory; `resume(out)` continues one that was interrupted
-(Ctrl-C or kill -9) from its last complete interaction. Both build the world (`worlds.make_world`,
-unless the caller passes `robot=`), a `Recorder`, and the session of the config's method
-(`registry.method_for`), run it and write the metrics. What a session does is its method's
-business; this module only wires.
+(Ctrl-C or kill -9) from its last complete interaction. Both check everything that can be checked
+first (the directory, the world, the method, and that its model backends can be set up here:
+`check_out`, `check_config`, `check_models`), so a bad argument creates nothing; then they take the
+directory's lock (`ive.runs.lock.RunLock`: one process per run), build the world
+(`worlds.make_world`, unless the caller passes `robot=`), a `Recorder`, and the session of the
+config's method (`registry.method_for`), run it and write the metrics. What a session does is its
+method's business; this module only wires.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -17,8 +21,9 @@ from typing import TYPE_CHECKING, Any
 
 from ive import __version__
 from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.lock import RunLock
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, OnProgress, Recorder
-from ive.runs.store import RunStore
+from ive.runs.store import RunStore, RunStoreError
 from ive.runs.summary import write_metrics
 
 from .registry import RunContext, method_for, method_name
@@ -32,6 +37,40 @@ if TYPE_CHECKING:
 
 class RunError(RuntimeError):
     """A run that cannot go on (e.g. the agent never produced anything executable)."""
+
+
+VIRTUAL_FILESYSTEMS = (Path("/proc"), Path("/sys"))
+"""Kernel filesystems no run directory belongs on."""
+
+
+def check_out(out: Path | str) -> Path:
+    """`out` as a new run directory's path, or ConfigError saying why it cannot be one: empty, an existing
+    file, under a file, on a kernel filesystem (/proc, /sys), or under a directory this process cannot
+    write. Nothing is created."""
+    if not str(out).strip():
+        raise ConfigError("--out must name a directory, got ''")
+    out = Path(out).expanduser()
+    resolved = out.resolve()
+    for root in VIRTUAL_FILESYSTEMS:
+        if resolved == root or root in resolved.parents:
+            raise ConfigError(f"--out {out} is under {root}, a kernel filesystem: choose a directory on a disk")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a directory")
+    ancestor = next((p for p in (out, *out.parents) if p.exists()), Path.cwd())
+    if not ancestor.is_dir():
+        raise ConfigError(f"--out {out} lies under {ancestor}, which is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out} cannot be written: {ancestor} is read-only for this user")
+    return out
+
+
+def _make_run_dir(out: Path, config: ExploreConfig) -> None:
+    """Create `out` and write its config.json; ConfigError when the filesystem refuses (read-only, full)."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        config.save(out / CONFIG_FILE)
+    except OSError as error:
+        raise ConfigError(f"cannot write the run directory {out}: {error.strerror or error}") from None
 
 
 @dataclass(frozen=True)
@@ -56,6 +95,24 @@ def check_config(config: ExploreConfig, given: frozenset[str] = frozenset()) -> 
         check(given)
 
 
+def check_models(config: ExploreConfig, given: frozenset[str] = frozenset()) -> None:
+    """ConfigError when a model backend the config names could not be set up on this machine, checked
+    without building it (`ive.models.specs.check_spec`: an API key, the extra and files it needs, a
+    readable recording); nothing when ``models`` are ``given``. Apart from `check_config`, because a
+    config may be valid here and run elsewhere (an `ive compare` job on a Ray cluster)."""
+    if "models" in given:
+        return
+    from ive.models.base import ModelError
+    from ive.models.specs import check_spec
+
+    for spec in config.agent.models:
+        try:
+            check_spec(spec)
+        except ModelError as error:
+            message = str(error)
+            raise ConfigError(message if spec in message else f"--model {spec}: {message}") from None
+
+
 def explore(
     config: ExploreConfig,
     out: Path,
@@ -71,22 +128,36 @@ def explore(
     robot, implementing `ive.world.GroundTruth`; it stays open, you close it); `tools` a tool box
     instead of the config's; `models` a chat model (or one per module: ``{"explorer": m, ...}``)
     instead of the backends the config names.
+
+    Raises:
+        ConfigError: `out` cannot be a run directory, already holds a run, or the config cannot run
+            (nothing is created then).
+        RunLockedError: another process is writing a run into `out`.
+        RunError: the run stopped (a model that produced nothing usable, a replay that diverged); what
+            it recorded stays, and `resume(out)` continues it.
     """
-    out = Path(out)
+    out = check_out(out)
     if (out / STORE_FILE).exists():
         raise ConfigError(f"{out} already holds a run: continue it with `ive explore --resume {out}`")
     if tools is not None and hasattr(config.agent, "tools"):  # the config records the tools the run used
         config = config.replace(agent=config.agent.replace(tools=tuple(tool.name for tool in tools.tools)))
     given = frozenset(k for k, v in (("robot", robot), ("tools", tools), ("models", models)) if v is not None)
     check_config(config, given)
-    out.mkdir(parents=True, exist_ok=True)
-    config.save(out / CONFIG_FILE)
-    with RunStore.create(out / STORE_FILE) as store:
-        store.set_meta("config", config.to_dict())
-        store.set_meta("method", method_name(config.agent))
-        store.set_meta("started", datetime.now(UTC).isoformat(timespec="seconds"))
-        store.set_meta("version", __version__)
-        return _run(config, out, store, on_progress, False, robot, tools, models)
+    check_models(config, given)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(f"cannot create the run directory {out}: {error.strerror or error}") from None
+    with RunLock(out):
+        if (out / STORE_FILE).exists():  # made by another process between the check above and the lock
+            raise ConfigError(f"{out} already holds a run: continue it with `ive explore --resume {out}`")
+        _make_run_dir(out, config)
+        with _created(out / STORE_FILE) as store:
+            store.set_meta("config", config.to_dict())
+            store.set_meta("method", method_name(config.agent))
+            store.set_meta("started", datetime.now(UTC).isoformat(timespec="seconds"))
+            store.set_meta("version", __version__)
+            return _run(config, out, store, on_progress, False, robot, tools, models)
 
 
 def resume(
@@ -98,11 +169,27 @@ def resume(
     models: ChatModel | Mapping[str, ChatModel] | None = None,
 ) -> ExploreResult:
     """Continue the interrupted run in `out` from its last complete interaction (pass the same `robot`,
-    `tools` and `models` the run was started with, if it was given any)."""
+    `tools` and `models` the run was started with, if it was given any).
+
+    Raises:
+        ConfigError: `out` holds no readable config, or it cannot run (its model backend, say).
+        RunStoreError: its store is missing, empty or damaged; RunLockedError: another process holds it.
+        RunError: as for `explore`.
+    """
     out = Path(out)
     config = ExploreConfig.load(out / CONFIG_FILE)
-    with RunStore.open(out / STORE_FILE) as store:
+    given = frozenset(k for k, v in (("robot", robot), ("tools", tools), ("models", models)) if v is not None)
+    check_config(config, given)
+    check_models(config, given)
+    with RunLock(out), RunStore.open(out / STORE_FILE) as store:
         return _run(config, out, store, on_progress, True, robot, tools, models)
+
+
+def _created(path: Path) -> RunStore:
+    try:
+        return RunStore.create(path)
+    except RunStoreError as error:
+        raise ConfigError(str(error)) from None
 
 
 def _run(

@@ -135,6 +135,10 @@ class CachedChatModel:
 
     The key uses the model's name: ``model_name`` (default ``inner.name``); in replay without
     `inner`, the model names found in the file are tried in the order they were recorded.
+
+    A resumed run calls `resume_after` with the number of answered calls its run store holds, so the
+    recording stays exactly the calls the run used (record) and each request asked again replays
+    the occurrence an uninterrupted replay would (replay).
     """
 
     def __init__(
@@ -219,6 +223,38 @@ class CachedChatModel:
 
     def __repr__(self) -> str:
         return f"CachedChatModel({self.inner!r}, {str(self.path)!r}, mode={self.mode!r})"
+
+    def resume_after(self, answered: int) -> int:
+        """Continue a run whose store holds its first `answered` answered calls (in order), made through
+        this cache; returns how many recordings that dropped (record) or counted as replayed (replay).
+
+        Record: the recordings after the first `answered` (in the order recorded) are dropped: they were
+        made after the run's last stored interaction (its process was killed mid-cycle), the resumed run
+        makes those requests again, and a replay must find the answers the run went on with. Replay:
+        the first `answered` recordings count as replayed already (a faithful replay consumed them in
+        the order recorded), so a request the resumed replay asks again gets its next occurrence.
+        """
+        if answered < 0:
+            raise ValueError(f"answered must be >= 0, got {answered}")
+        if self.mode == "off":
+            return 0
+        with self._lock:
+            db = self._connection()
+            keys = [row[0] for row in db.execute("SELECT key FROM completions ORDER BY rowid LIMIT ?", (answered,))]
+            if self.mode == "replay":
+                self._seen = Counter(keys)
+                return len(keys)
+            last = db.execute(
+                "SELECT rowid FROM completions ORDER BY rowid LIMIT 1 OFFSET ?", (max(answered - 1, 0),)
+            ).fetchone()
+            if answered == 0:
+                dropped = db.execute("DELETE FROM completions").rowcount
+            elif last is None:
+                dropped = 0
+            else:
+                dropped = db.execute("DELETE FROM completions WHERE rowid > ?", (last[0],)).rowcount
+            db.commit()
+        return dropped
 
     def complete(self, request: ChatRequest) -> Completion:
         if self.mode == "off":

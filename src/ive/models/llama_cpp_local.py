@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .base import ChatRequest, Completion, ModelError, Usage
-from .openai_compat import to_openai_message
+from .openai_compat import MAX_REPLY_CHARS, cap_reply, failed_after, to_openai_message
 
 logger = logging.getLogger(__name__)
 
@@ -138,12 +138,12 @@ class LlamaCppChatModel:
             try:
                 response = self._llama.create_chat_completion(**kwargs)
             except (ValueError, RuntimeError) as error:
-                raise ModelError(f"llama.cpp failed on {self.name}: {error}") from error
+                raise failed_after(ModelError(f"llama.cpp failed on {self.name}: {error}"), started) from error
         latency = time.perf_counter() - started
         choice = response["choices"][0]
         usage = response.get("usage") or {}
         return Completion(
-            text=choice["message"].get("content") or "",
+            text=cap_reply(choice["message"].get("content") or "", MAX_REPLY_CHARS),
             model=self.name,
             usage=Usage(int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0))),
             latency_s=latency,

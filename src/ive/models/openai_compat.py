@@ -1,7 +1,9 @@
 """The OpenAI-compatible backend: GPT-4o, or any vLLM / Ollama / llama.cpp server, via the `openai` SDK.
 
 Retries are this module's own bounded loop (the SDK's are switched off, so the two never stack).
-It knows nothing of prompts or parsing: a `ChatRequest` goes out, a `Completion` comes back.
+A reply longer than `MAX_REPLY_CHARS` is cut to it before anyone stores or re-sends it, and a call
+that fails still reports how long it took (`ModelError.latency_s`). It knows nothing of prompts or
+parsing: a `ChatRequest` goes out, a `Completion` comes back.
 """
 
 from __future__ import annotations
@@ -31,6 +33,25 @@ LOCAL_API_KEY = "sk-no-key-required"
 
 _RETRY_STATUS = frozenset({408, 409, 429})
 
+MAX_REPLY_CHARS = 32_768
+"""The longest reply text kept (about 8k tokens, four times the modules' `max_tokens`): a server that
+ignores `max_tokens` (or sends garbage) is cut here, so a run store, a model cache and a re-ask that
+quotes the reply never carry more."""
+
+DEFAULT_TIMEOUT_S = 120.0
+DEFAULT_RETRIES = 4
+
+
+def cap_reply(text: str, limit: int = MAX_REPLY_CHARS) -> str:
+    """`text` cut to `limit` characters (unchanged when it is shorter)."""
+    return text if len(text) <= limit else text[:limit]
+
+
+def failed_after(error: ModelError, started: float) -> ModelError:
+    """`error` with ``latency_s``: the seconds since `started` (`time.perf_counter`) the failed call took."""
+    error.latency_s = time.perf_counter() - started  # type: ignore[attr-defined]
+    return error
+
 
 class OpenAIChatModel:
     """A chat model behind an OpenAI-compatible endpoint.
@@ -42,13 +63,15 @@ class OpenAIChatModel:
         api_key: the key; None means ``OPENAI_API_KEY`` for OpenAI (and for ``OPENAI_BASE_URL``, as
             the SDK does), a placeholder for a server given as ``base_url`` (the user's OpenAI key
             is not sent to it; pass ``api_key`` for a remote server that needs one).
-        timeout: seconds allowed for one HTTP request.
+        timeout: seconds allowed for one HTTP request (`ive explore --timeout`).
         max_retries: further attempts after a 408/409/429/5xx, a timeout or a refused connection
+            (`ive explore --retries`)
             (so at most ``max_retries + 1`` requests), waiting ``backoff_s * 2**attempt`` seconds
             (capped at ``max_backoff_s``, or the server's ``Retry-After`` when it gives one).
         grammar: how to send `ChatRequest.grammar` (see `GrammarMode`); None: never sent.
         extra_body: further fields for every request body (server-specific sampling options).
         client: an `openai.OpenAI` to use instead of building one (its own retries are switched off).
+        max_reply_chars: a longer reply is cut to this many characters (`finish_reason` ``length``).
 
     Raises:
         ModelError: at construction, when OpenAI is meant but no key is configured.
@@ -60,17 +83,23 @@ class OpenAIChatModel:
         *,
         base_url: str | None = None,
         api_key: str | None = None,
-        timeout: float = 120.0,
-        max_retries: int = 4,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        max_retries: int = DEFAULT_RETRIES,
         backoff_s: float = 1.0,
         max_backoff_s: float = 30.0,
         grammar: GrammarMode | None = None,
         extra_body: Mapping[str, Any] | None = None,
         client: openai.OpenAI | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        max_reply_chars: int = MAX_REPLY_CHARS,
     ) -> None:
         if max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+        if not timeout > 0:
+            raise ValueError(f"timeout must be a positive number of seconds, got {timeout}")
+        if max_reply_chars < 1:
+            raise ValueError(f"max_reply_chars must be at least 1, got {max_reply_chars}")
+        self.max_reply_chars = max_reply_chars
         if grammar not in (None, "gbnf", "vllm", "vllm-guided"):
             raise ValueError(f"grammar must be None, 'gbnf', 'vllm' or 'vllm-guided', got {grammar!r}")
         self.model = model
@@ -84,6 +113,7 @@ class OpenAIChatModel:
         self.extra_body = dict(extra_body or {})
         self._sleep = sleep
         self._warned_grammar = False
+        self._warned_long = False
         if client is not None:
             self.client = client.with_options(max_retries=0, timeout=timeout)
         else:
@@ -107,17 +137,23 @@ class OpenAIChatModel:
     def complete(self, request: ChatRequest) -> Completion:
         """Answer `request`, retrying transient failures a bounded number of times.
 
-        ``latency_s`` is the wall time of the whole call, retries and waits included.
+        ``latency_s`` is the wall time of the whole call, retries and waits included; a reply longer
+        than `max_reply_chars` is cut to it.
 
         Raises:
             ModelError: the key was refused, the model or server is missing, the request was
-                rejected, or every attempt failed; the message says which and what to check.
+                rejected, or every attempt failed; the message says which and what to check, and
+                its ``latency_s`` how long the failed call took.
         """
         kwargs = self._request_kwargs(request)
         started = time.perf_counter()
-        response = self._create_with_retries(kwargs)
-        latency = time.perf_counter() - started
-        return self._completion_of(response, latency)
+        try:
+            response = self._create_with_retries(kwargs)
+            latency = time.perf_counter() - started
+            return self._completion_of(response, latency)
+        except ModelError as error:
+            failed_after(error, started)
+            raise
 
     # --- the request ----------------------------------------------------------------------------
 
@@ -206,6 +242,14 @@ class OpenAIChatModel:
             )
         choice = response.choices[0]
         text = (choice.message.content if choice.message is not None else None) or ""
+        finish_reason = choice.finish_reason or ""
+        if not isinstance(text, str):
+            text = str(text)
+        if len(text) > self.max_reply_chars:
+            if not self._warned_long:  # once per backend: a server that sends one endless reply sends many
+                logger.warning("%r: a reply of %d characters was cut to %d", self, len(text), self.max_reply_chars)
+                self._warned_long = True
+            text, finish_reason = cap_reply(text, self.max_reply_chars), "length"
         usage = Usage(
             prompt_tokens=int(getattr(response.usage, "prompt_tokens", 0) or 0),
             completion_tokens=int(getattr(response.usage, "completion_tokens", 0) or 0),
@@ -217,7 +261,7 @@ class OpenAIChatModel:
             usage=usage,
             latency_s=latency,
             cost_usd=estimate_cost(model, usage),
-            finish_reason=choice.finish_reason or "",
+            finish_reason=finish_reason,
         )
 
 

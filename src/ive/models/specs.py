@@ -23,12 +23,18 @@ uses to add one::
     register_backend(Backend("lmstudio", build_openai_compatible, default_url="http://127.0.0.1:1234/v1",
                              help="LM Studio"))
 
+`check_spec` checks a spec as far as can be done without building its backend (an API key for
+OpenAI, llama-cpp-python and the GGUF file for ``llamacpp``, a readable recording for ``replay``), so
+a run can refuse a spec before it creates anything; `connection_options` gives the ``timeout`` and
+``max_retries`` options to the backends that take them.
+
 This module only parses specs and builds the backend; it knows nothing of what the backends are
 asked, and it imports a backend's SDK only when that backend is built.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import os
 from collections.abc import Callable, Mapping
@@ -92,6 +98,8 @@ class Backend:
         takes: ``"server"``: ``KIND:MODEL[@URL]``; ``"path"``: ``KIND:PATH``, a file or directory.
         projector: a path may be followed by ``,mmproj=PATH`` (``takes="path"`` only).
         help: what the kind is, for the help line of every spec error (``"needs OPENAI_API_KEY"``).
+        check: ``check(spec)`` raises `ModelError` when the backend could not be built (a missing key,
+            package or file) without building it; None checks nothing beyond parsing.
     """
 
     kind: str
@@ -102,6 +110,7 @@ class Backend:
     takes: Literal["server", "path"] = "server"
     projector: bool = False
     help: str = ""
+    check: Callable[[BackendSpec], None] | None = None
 
     def __post_init__(self) -> None:
         if not self.kind or not self.kind.replace("-", "").replace("_", "").isalnum():
@@ -290,6 +299,76 @@ def build_replay(spec: BackendSpec, **options: Any) -> ChatModel:
     return CachedChatModel(None, Path(spec.model), mode="replay", **options)
 
 
+def check_spec(spec: str | BackendSpec) -> BackendSpec:
+    """Check `spec` as far as can be done without building its backend; returns it parsed.
+
+    It must read (`parse_spec`), and its kind's `Backend.check` must pass: OpenAI needs a key (unless a
+    URL is given), ``llamacpp`` needs llama-cpp-python and its GGUF files, ``replay`` a readable
+    recording. Nothing is connected to and no model is loaded.
+
+    Raises:
+        ModelSpecError: the spec names no backend.
+        ModelError: the backend could not be set up; the message says what is missing.
+    """
+    parsed = parse_spec(spec) if isinstance(spec, str) else spec
+    backend = _BACKENDS.get(parsed.kind)
+    if backend is None:
+        raise ModelSpecError(f"unknown model backend {parsed.kind!r} in spec {str(parsed)!r}; {spec_help()}")
+    if backend.check is not None:
+        backend.check(parsed)
+    return parsed
+
+
+def connection_options(
+    spec: str | BackendSpec, *, timeout: float | None = None, retries: int | None = None
+) -> dict[str, Any]:
+    """The options of `from_spec` that set a request's timeout (s) and its retries, for a backend that takes
+    them (the OpenAI-compatible servers: ``timeout``, ``max_retries``); empty for one that does not (llama.cpp
+    in process, a replay) and for the values left None."""
+    parsed = parse_spec(spec) if isinstance(spec, str) else spec
+    backend = _BACKENDS.get(parsed.kind)
+    if backend is None:
+        return {}
+    wanted = {"timeout": timeout, "max_retries": retries}
+    if backend.build is build_openai_compatible:
+        accepted = set(wanted)
+    elif _takes_any_keyword(backend.build):
+        accepted = set()
+    else:
+        accepted = set(inspect.signature(backend.build).parameters) & set(wanted)
+    return {name: value for name, value in wanted.items() if name in accepted and value is not None}
+
+
+def _check_openai(spec: BackendSpec) -> None:
+    """OpenAI itself needs a key: ``OPENAI_API_KEY`` (a server given as a URL, or ``OPENAI_BASE_URL``, does not)."""
+    if spec.base_url is not None or os.environ.get("OPENAI_BASE_URL", "").strip():
+        return
+    if not os.environ.get("OPENAI_API_KEY", "").strip():
+        raise ModelError(
+            f"model {spec.model!r} is OpenAI's and there is no API key: set OPENAI_API_KEY, or use a local "
+            "OpenAI-compatible server instead, e.g. --model ollama:qwen2.5vl or vllm:MODEL@http://127.0.0.1:8000/v1"
+        )
+
+
+def _check_llama_cpp(spec: BackendSpec) -> None:
+    """llama-cpp-python must be importable, and the GGUF (and its projector) must be files."""
+    if importlib.util.find_spec("llama_cpp") is None:
+        raise ModelError(
+            "the in-process llama.cpp backend needs llama-cpp-python: pip install 'ive[local]' "
+            "(or: pip install 'llama-cpp-python[server]>=0.3,<0.4')"
+        )
+    for what, path in (("GGUF model", spec.model), ("projector", spec.projector)):
+        if path is not None and not Path(path).expanduser().is_file():
+            raise ModelError(f"no {what} file at {path}")
+
+
+def _check_replay(spec: BackendSpec) -> None:
+    """The recording must exist and read as one (opened read-only, then closed)."""
+    from .cache import _open_for_replay, resolve_cache_path
+
+    _open_for_replay(resolve_cache_path(Path(spec.model))).close()
+
+
 def default_spec(environ: Mapping[str, str] = os.environ) -> str | None:
     """The backend to use when the user names none: GPT-4o when ``OPENAI_API_KEY`` is set, else None
     (the caller then runs the offline symbolic reasoner, which needs no model)."""
@@ -329,7 +408,7 @@ def _check_options(
 
 # --- the built-in kinds ---------------------------------------------------------------------------
 
-register_backend(Backend("openai", build_openai_compatible, help="needs OPENAI_API_KEY"))
+register_backend(Backend("openai", build_openai_compatible, help="needs OPENAI_API_KEY", check=_check_openai))
 register_backend(  # Ollama takes JSON schemas only, no GBNF: no grammar mode
     Backend("ollama", build_openai_compatible, default_url="http://127.0.0.1:11434/v1")
 )
@@ -361,6 +440,15 @@ register_backend(
         takes="path",
         projector=True,
         help="a GGUF in process, extra 'local'",
+        check=_check_llama_cpp,
     )
 )
-register_backend(Backend("replay", build_replay, takes="path", help="a run directory or a recording's .sqlite file"))
+register_backend(
+    Backend(
+        "replay",
+        build_replay,
+        takes="path",
+        help="a run directory or a recording's .sqlite file",
+        check=_check_replay,
+    )
+)

@@ -1,8 +1,9 @@
 """Recording a run: episodes, interactions, frames and progress, written the same way for every method.
 
 `Recorder` writes what happens in a world (`ive.world.GroundTruth`) into the run directory: the
-evaluation graph and ground-truth poses after each interaction, both camera views as PNG, and the
-progress a bar shows. Every kind of session (the IVE loop, the RL agents, a person at the browser)
+evaluation graph and ground-truth poses after each interaction, both camera views as PNG, the
+progress a bar shows, and (for a `ive.world.RestorableWorld`) the world's exact state to resume
+from. Every kind of session (the IVE loop, the RL agents, a person at the browser)
 records through it, so the metrics compare like with like. The episode schedule (`episode_seed`)
 and how a resumed run puts its world back (`put_world_back`) live here too, for the same reason.
 
@@ -11,6 +12,7 @@ This module knows nothing of agents, tools or simulators: only the `GroundTruth`
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -21,9 +23,11 @@ import numpy as np
 from PIL import Image
 
 from ive.runs.config import ExploreConfig
-from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, PoseRecord, RunStore, StepRecord
+from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, PoseRecord, RunStore, Snapshot, StepRecord
 from ive.scene.graph import SceneGraph
-from ive.world import GroundTruth, Observation, PickPlaceResult, Workspace
+from ive.world import GroundTruth, Observation, PickPlaceResult, RestorableWorld, Workspace
+
+logger = logging.getLogger(__name__)
 
 CONFIG_FILE = "config.json"
 STORE_FILE = "run.sqlite"
@@ -69,10 +73,21 @@ def set_poses(world: GroundTruth, poses: Mapping[str, PoseRecord]) -> None:
     world.restore_poses({name: (p.position, p.orientation) for name, p in poses.items()})
 
 
-def put_world_back(world: GroundTruth, seed: int, episode: int, poses: Mapping[str, PoseRecord]) -> None:
-    """After a resume, mid-episode: the episode's layout (`episode_seed(seed, episode)`), then `poses`."""
+def put_world_back(
+    world: GroundTruth, seed: int, episode: int, poses: Mapping[str, PoseRecord], state: bytes | None = None
+) -> bool:
+    """After a resume, mid-episode: the world exactly as `state` (a `Snapshot.world`) saved it, when it is a
+    `RestorableWorld` that can restore it; else the episode's layout (`episode_seed(seed, episode)`) with the
+    objects put at `poses` (at rest: close, not exact). Returns whether the world was restored exactly."""
+    if state is not None and isinstance(world, RestorableWorld):
+        try:
+            world.restore_state(state)
+            return True
+        except ValueError as error:
+            logger.warning("the world's saved state could not be restored (%s); using the recorded poses", error)
     world.reset(episode_seed(seed, episode))
     set_poses(world, poses)
+    return False
 
 
 def robot_record(result: PickPlaceResult | None) -> dict[str, Any]:
@@ -105,6 +120,8 @@ class Recorder:
         self.frames = out / FRAMES_DIR
         if config.save_frames:
             self.frames.mkdir(exist_ok=True)
+        self.restorable = isinstance(world, RestorableWorld)
+        """Whether each interaction saves the world's exact state (`RestorableWorld`) for an exact resume."""
         self.seen: set[str] = set()
         self.failures = 0
         self.steps_done = 0
@@ -141,8 +158,14 @@ class Recorder:
         agent_after: SceneGraph | None = None,
         new_cycle: dict[str, Any] | None = None,
         calls: Sequence[CallRecord] = (),
+        agent_state: Mapping[str, Any] | None = None,
     ) -> None:
-        """Record one interaction (and the cycle that planned it, when it is the cycle's first)."""
+        """Record one interaction (and the cycle that planned it, when it is the cycle's first).
+
+        `agent_state` (JSON) is what the session needs, beyond the records, to continue exactly after this
+        interaction; it is kept with the world's exact state (if the world can save one) in the store's
+        snapshot, written in the same transaction.
+        """
         evaluation = self.eval_graph().to_text()
         now = time.perf_counter()
         record = StepRecord(
@@ -162,10 +185,21 @@ class Recorder:
         self._clock = now
         self._save_frames(observation, f"step{step:05d}")
         cycle_record = CycleRecord(cycle, step, new_cycle) if new_cycle is not None else None
-        self.store.record_interaction(record, cycle_record, calls)
+        snapshot = Snapshot(step, self._world_state(), dict(agent_state or {}))
+        self.store.record_interaction(record, cycle_record, calls, snapshot)
         self.seen.add(evaluation)
         self.failures += not succeeded
         self.steps_done = step + 1
+
+    def _world_state(self) -> bytes | None:
+        """The world's exact state now, or None (a world that cannot save one, now or at all)."""
+        if not self.restorable:
+            return None
+        try:
+            return self.world.save_state()  # type: ignore[attr-defined]
+        except ValueError as error:
+            logger.debug("no exact state of the world after this interaction: %s", error)
+            return None
 
     def progress(self) -> Progress:
         return Progress(self.steps_done, self.config.steps, len(self.seen), self.failures)

@@ -11,11 +11,19 @@ Tables (JSON in TEXT columns, scene graphs in the paper's text format):
   cycles(cycle, first_step, record)   one plan: retrieved graphs, proposals, verdicts, executed skills
   steps(step, ...)            one interaction: skill, outcome, agent and evaluation graphs, poses
   model_calls(id, ...)        module, prompt, image hashes, reply, tokens, latency, cost, error
+  snapshot(step, world, agent)  what resuming after the latest interaction needs to continue exactly: the
+                              world's exact state (`ive.world.RestorableWorld.save_state`, or NULL) and
+                              the agent's (random generator states); one row, replaced with every interaction
+
+A store is checked when opened: an empty file, or one without the tables above, is reported as
+damaged (`RunStoreError`), never silently treated as a run with no interactions.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sqlite3
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -72,7 +80,16 @@ CREATE TABLE IF NOT EXISTS model_calls (
     error TEXT NOT NULL,
     problems TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS snapshot (
+    id INTEGER PRIMARY KEY CHECK (id = 0),
+    step INTEGER NOT NULL,
+    world BLOB,
+    agent TEXT NOT NULL
+);
 """
+
+REQUIRED_TABLES = ("meta", "episodes", "cycles", "steps", "model_calls")
+"""The tables every run store has had since its first version (`snapshot` came later and is added on open)."""
 
 
 class RunStoreError(ValueError):
@@ -139,6 +156,19 @@ class StepRecord:
 
 
 @dataclass(frozen=True)
+class Snapshot:
+    """What continuing a run exactly after interaction `step` needs beyond the store's records.
+
+    `world` is the world's exact state (`ive.world.RestorableWorld.save_state`), None for a world that
+    cannot save one; `agent` is the session's own (JSON: the random generators' states, say).
+    """
+
+    step: int
+    world: bytes | None
+    agent: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class CallRecord(ModelCallRecord):
     """One model call as the store keeps it: the call's record, and where in the run it was made.
 
@@ -163,26 +193,56 @@ class RunStore:
 
     @classmethod
     def create(cls, path: Path) -> RunStore:
+        """A new store at `path`. Its tables are written under a temporary name first and the file appears at
+        `path` whole, so an empty `path` is always a damaged store, never one being created."""
         if path.exists():
             raise RunStoreError(f"{path} already exists: continue it with --resume, or choose another --out")
         path.parent.mkdir(parents=True, exist_ok=True)
+        draft = path.with_name(path.name + ".new")
+        try:
+            draft.unlink(missing_ok=True)
+            with contextlib.closing(sqlite3.connect(draft)) as db:
+                db.executescript(SCHEMA)
+                db.commit()
+            _publish(draft, path)
+        except FileExistsError:
+            raise RunStoreError(f"{path} already exists: continue it with --resume, or choose another --out") from None
+        except (OSError, sqlite3.Error) as error:
+            raise RunStoreError(f"cannot create the run store {path}: {error}") from None
+        finally:
+            draft.unlink(missing_ok=True)
         return cls._connect(path)
 
     @classmethod
     def open(cls, path: Path) -> RunStore:
+        """The existing store at `path`; RunStoreError when there is none, or it is empty or damaged."""
         if not path.is_file():
             raise RunStoreError(f"no run store at {path}: is it a run directory written by `ive explore`?")
-        return cls._connect(path)
+        if path.stat().st_size == 0:
+            raise RunStoreError(
+                f"{path} is empty (0 bytes): the run store is damaged (a full disk, or a copy cut short), "
+                "so its run can be neither resumed nor reported"
+            )
+        return cls._connect(path, existing=True)
 
     @classmethod
-    def _connect(cls, path: Path) -> RunStore:
+    def _connect(cls, path: Path, existing: bool = False) -> RunStore:
         try:
             db = sqlite3.connect(path, isolation_level=None)
+        except sqlite3.Error as error:
+            raise RunStoreError(f"cannot open the run store {path}: {error}") from None
+        try:
+            if existing:
+                _check_tables(db, path)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
             db.executescript(SCHEMA)
         except sqlite3.DatabaseError as error:
+            db.close()
             raise RunStoreError(f"{path} is not a readable run store: {error}") from None
+        except RunStoreError:
+            db.close()
+            raise
         return cls(db, path)
 
     def close(self) -> None:
@@ -223,10 +283,20 @@ class RunStore:
         )
 
     def record_interaction(
-        self, step: StepRecord, cycle: CycleRecord | None = None, calls: Iterable[CallRecord] = ()
+        self,
+        step: StepRecord,
+        cycle: CycleRecord | None = None,
+        calls: Iterable[CallRecord] = (),
+        snapshot: Snapshot | None = None,
     ) -> None:
-        """Write one interaction atomically, with its cycle (if new) and the model calls made for it."""
+        """Write one interaction atomically, with its cycle (if new), the model calls made for it and the
+        snapshot to resume from after it (which replaces the previous one)."""
         with self._transaction():
+            if snapshot is not None:
+                self._db.execute(
+                    "INSERT OR REPLACE INTO snapshot VALUES (0, ?, ?, ?)",
+                    (snapshot.step, snapshot.world, json.dumps(snapshot.agent)),
+                )
             if cycle is not None:
                 self._db.execute(
                     "INSERT INTO cycles VALUES (?, ?, ?)", (cycle.cycle, cycle.first_step, json.dumps(cycle.record))
@@ -256,6 +326,12 @@ class RunStore:
             self._db.execute(
                 "INSERT INTO cycles VALUES (?, ?, ?)", (cycle.cycle, cycle.first_step, json.dumps(cycle.record))
             )
+            self._insert_calls(calls)
+
+    def add_calls(self, calls: Iterable[CallRecord]) -> None:
+        """Write model calls of a cycle already in the store that no interaction carries (the calls of an
+        interaction that was not recorded because the run stopped there)."""
+        with self._transaction():
             self._insert_calls(calls)
 
     def update_cycle(self, cycle: int, record: dict[str, Any]) -> None:
@@ -325,6 +401,15 @@ class RunStore:
         row = self._db.execute(f"SELECT {_STEP_COLUMNS} FROM steps WHERE step = ?", (step,)).fetchone()
         return None if row is None else _step_of(row)
 
+    def snapshot(self) -> Snapshot | None:
+        """The snapshot written with the latest interaction, or None (no interaction yet, or a store written
+        before snapshots were kept)."""
+        row = self._db.execute("SELECT step, world, agent FROM snapshot WHERE id = 0").fetchone()
+        if row is None:
+            return None
+        step, world, agent = row
+        return Snapshot(step, bytes(world) if world is not None else None, json.loads(agent))
+
     def episodes(self) -> list[EpisodeRecord]:
         rows = self._db.execute("SELECT * FROM episodes ORDER BY episode").fetchall()
         return [EpisodeRecord(*row[:5], _poses_from_json(row[5])) for row in rows]
@@ -365,6 +450,31 @@ class RunStore:
             "cost_usd": cost,
             "cached_model_calls": cached,
         }
+
+
+def _publish(draft: Path, path: Path) -> None:
+    """Put the finished `draft` at `path`: a hard link, which fails if another process made `path` meanwhile;
+    a rename where the filesystem has no hard links."""
+    try:
+        os.link(draft, path)
+    except FileExistsError:
+        raise
+    except OSError:
+        if path.exists():
+            raise FileExistsError(path) from None
+        os.replace(draft, path)
+
+
+def _check_tables(db: sqlite3.Connection, path: Path) -> None:
+    """RunStoreError naming the tables an existing store lacks (a damaged file, or some other database)."""
+    found = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    missing = [name for name in REQUIRED_TABLES if name not in found]
+    if missing:
+        tables = ", ".join(missing)
+        raise RunStoreError(
+            f"{path} is damaged: it lacks the run store's {tables} table{'s' if len(missing) > 1 else ''}, "
+            "so its run can be neither resumed nor reported"
+        )
 
 
 _STEP_COLUMNS = (

@@ -21,6 +21,28 @@ from ive.scene.graph import SceneGraph, parse_recorded
 METRICS_FILE = "metrics.json"
 """The run's metrics, in its run directory (`write_metrics`, `read_metrics`)."""
 
+FALLBACK_SOURCE = "failed:arrange"
+"""A cycle's source when no module produced a usable plan and the loop's fallback arranged an object."""
+
+
+def fallback_cycles(cycles: Sequence[CycleRecord]) -> int:
+    """Cycles that ran the fallback because the modules produced no usable plan (`FALLBACK_SOURCE`)."""
+    return sum(1 for cycle in cycles if cycle.record.get("source") == FALLBACK_SOURCE)
+
+
+def failure_counts(store: RunStore) -> dict[str, int]:
+    """What a run's summary line shows of its failures, from its store (also for a run that stopped or has
+    no interactions yet): interactions, failed skills, model calls, failed model calls, fallback cycles."""
+    steps = list(store.steps())
+    totals = store.call_totals()
+    return {
+        "interactions": len(steps),
+        "failures": sum(1 for s in steps if not s.succeeded),
+        "model_calls": totals["model_calls"],
+        "failed_model_calls": totals["failed_model_calls"],
+        "model_fallback_cycles": fallback_cycles(list(store.cycles())),
+    }
+
 
 def interactions_of(steps: Sequence[StepRecord], episodes: Sequence[EpisodeRecord]) -> list[Step]:
     """The run as metric interactions: (evaluation graph before, action, evaluation graph after, episode)."""
@@ -58,7 +80,8 @@ def metrics_of(
     method: str = "",
 ) -> dict[str, Any]:
     """The metrics of a run from its records (for a caller that has read them already): Appendix A on the
-    evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals.
+    evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals and
+    model failures (``failed_model_calls``; ``model_fallback_cycles``, cycles with no usable plan).
     `method` is the run's method name (`ive.methods.method_name`), as its store's meta records it."""
     interactions = interactions_of(steps, episodes)
     if not interactions:
@@ -97,6 +120,7 @@ def metrics_of(
         "seconds_per_interaction": wall / len(steps),
         "seconds_by_phase": dict(phases),
         **call_totals,
+        "model_fallback_cycles": fallback_cycles(cycles),
     }
 
 

@@ -31,13 +31,25 @@ Speed settings (`PhysicsConfig`) and what they trade, measured in `benchmarks/be
   scene bit for bit) from cached mesh files; objects start resting on the table, so no settling.
 - Cameras use the TinyRenderer (CPU, headless) without shadows, and draw the table analytically
   (`ive.sim.camera`): rasterising a table-sized box took both views from 4.9 to 11.5 ms of CPU.
+
+Exact state (`save_state` / `restore_state`, what makes a resumed run equal an uninterrupted one): the
+state is the layout seed of the last reset and every command since (pick-places, hand placements,
+restored poses), and restoring it re-runs them on a fresh reset. PyBullet's own snapshots do not
+suffice: after `restoreState` (in memory or from a `saveBullet` file) positions and velocities are
+identical, yet the next primitive differs by about 1e-4 m and the one after by decimetres, because the
+order of the contact manifolds (which orders the solver's rows) and the bodies' sleep timers are not
+part of a snapshot. Re-running from a reset reproduces them bit for bit; the state carries every
+object's pose and velocity as saved, and `restore_state` checks them.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +80,18 @@ HOLD_FORCE = 50.0
 
 REACH_MARGIN = 0.25
 """The suction reaches this far (m) beyond the workspace bounds, so objects can be put off the table."""
+
+STATE_FORMAT = "ive.sim.TabletopEnv/1"
+"""What `TabletopEnv.save_state` writes: zlib-compressed JSON naming this format."""
+
+MAX_COMMANDS = 10_000
+"""Commands kept since the last reset for `save_state`; past this many (an episode of more interactions,
+or a caller restoring poses again and again) the env keeps none and has no exact state until its next
+reset (about 60 bytes each: at most a few hundred kB)."""
+
+
+class StateError(SceneError):
+    """A saved state that is not this env's, or that re-running did not reproduce exactly."""
 
 
 @dataclass(frozen=True)
@@ -168,6 +192,7 @@ class TabletopEnv:
         self._client = p.connect(p.DIRECT)
         self._seeds = np.random.default_rng(seed)
         self._objects: list[_Object] = []
+        self._commands: list[list[Any]] | None = []  # state-changing commands since the last reset (save_state)
         self._observation: Observation | None = None
         self.seed = seed
         self.reset(seed)
@@ -183,6 +208,7 @@ class TabletopEnv:
         specs = self._fixed_objects or choose_objects(rng, self._n_objects, self._shapes, self._colours)
         placed = place_objects(rng, specs, self.workspace)
         self._build_world(placed)
+        self._commands = []
         return self.observe()
 
     def close(self) -> None:
@@ -245,6 +271,8 @@ class TabletopEnv:
                 raise SceneError(f"{name!r}: expected (position xyz, orientation xyzw), got {pose!r}") from None
             checked.append((index[name], _vector(name, "position", position, 3), _quaternion(name, orientation)))
         c = self._client
+        names = self.objects
+        self._log(["restore_poses", [[names[i], list(pos), list(orn)] for i, pos, orn in checked]])
         for i, position, orientation in checked:
             p.resetBasePositionAndOrientation(self._objects[i].body, position, orientation, physicsClientId=c)
         for obj in self._objects:
@@ -252,6 +280,87 @@ class TabletopEnv:
         set_asleep(c, [o.body for o in self._objects], True)
         p.performCollisionDetection(physicsClientId=c)  # fresh contact points for the next primitive's riders
         self._observation = None
+
+    # --- exact state ---------------------------------------------------------------------------
+
+    def save_state(self) -> bytes:
+        """The env's exact state as bytes (`STATE_FORMAT`): the layout seed, every command since the last
+        reset, and every object's pose and velocity now (what `restore_state` checks).
+
+        Costs a JSON encoding of the commands since the last reset (about 60 bytes each before
+        compression), so it grows with the episode; see the module docstring for why this is not a
+        PyBullet snapshot.
+
+        Raises:
+            StateError: more than `MAX_COMMANDS` commands since the last reset: no exact state is kept.
+        """
+        if self._commands is None:
+            raise StateError(f"more than {MAX_COMMANDS:,} commands since the last reset: no exact state is kept")
+        record = {
+            "format": STATE_FORMAT,
+            "seed": self.seed,
+            "objects": list(self.objects),
+            "commands": self._commands,
+            "bodies": self._body_states(),
+        }
+        return zlib.compress(json.dumps(record, separators=(",", ":")).encode(), 6)
+
+    def restore_state(self, state: bytes) -> None:
+        """Put the env exactly where `save_state` found it: reset to the saved layout and re-run the saved
+        commands (as long as the episode was when saved, in primitives), then check every object's pose and
+        velocity against the saved ones, bit for bit.
+
+        Raises:
+            StateError: for bytes that are not a state of this env's objects, or when re-running did not
+                reproduce the saved poses and velocities (another PyBullet build, say); the env is then
+                where re-running left it.
+        """
+        try:
+            record = json.loads(zlib.decompress(state))
+            seed, commands, saved = int(record["seed"]), list(record["commands"]), record["bodies"]
+            if record.get("format") != STATE_FORMAT:
+                raise ValueError(f"format {record.get('format')!r}")
+        except (zlib.error, ValueError, TypeError, KeyError) as error:
+            raise StateError(f"not a saved state of a TabletopEnv ({STATE_FORMAT}): {error}") from None
+        self.reset(seed)
+        if list(record.get("objects", [])) != list(self.objects):
+            raise StateError(f"the saved state is of the objects {record.get('objects')}, not {list(self.objects)}")
+        for command in commands:
+            self._rerun(command)
+        now = self._body_states()
+        if now != saved:
+            off = max(abs(a - b) for x, y in zip(now, saved, strict=True) for a, b in zip(x, y, strict=True))
+            raise StateError(
+                f"re-running {len(commands)} commands did not reproduce the saved state (off by up to {off:.3g}): "
+                "the simulation is not deterministic here"
+            )
+
+    def _log(self, command: list[Any]) -> None:
+        if self._commands is not None:
+            self._commands.append(command)
+            if len(self._commands) > MAX_COMMANDS:
+                self._commands = None
+
+    def _rerun(self, command: Sequence[Any]) -> None:
+        kind, *args = command
+        if kind == "pick_place":
+            self.pick_place(tuple(args[0]), tuple(args[1]), float(args[2]))
+        elif kind == "hand_place":
+            self.hand_place(str(args[0]), tuple(args[1]), float(args[2]))
+        elif kind == "restore_poses":
+            self.restore_poses({name: (position, orientation) for name, position, orientation in args[0]})
+        else:
+            raise StateError(f"the saved state holds an unknown command {kind!r}")
+
+    def _body_states(self) -> list[list[float]]:
+        """Every object's position, orientation, linear and angular velocity, as 13 floats."""
+        c = self._client
+        states = []
+        for obj in self._objects:
+            position, orientation = p.getBasePositionAndOrientation(obj.body, physicsClientId=c)
+            linear, angular = p.getBaseVelocity(obj.body, physicsClientId=c)
+            states.append([float(v) for v in (*position, *orientation, *linear, *angular)])
+        return states
 
     # --- the Robot protocol ------------------------------------------------------------------
 
@@ -286,6 +395,7 @@ class TabletopEnv:
         place = self._checked_point("place", place_xy)
         if not math.isfinite(rotation):
             raise PickPlaceError(f"rotation must be a finite angle in radians, got {rotation!r}")
+        self._log(["pick_place", list(pick), list(place), float(rotation)])
         index = self._topmost_object(pick)
         if index is None:
             return PickPlaceResult(None, pick, place, rotation=rotation)
@@ -309,6 +419,7 @@ class TabletopEnv:
         place = self._checked_point("place", place_xy)
         if not math.isfinite(rotation):
             raise PickPlaceError(f"rotation must be a finite angle in radians, got {rotation!r}")
+        self._log(["hand_place", name, list(place), float(rotation)])
         index = self.object_ids[name]
         position = p.getBasePositionAndOrientation(self._objects[index].body, physicsClientId=self._client)[0]
         self._observation = None
