@@ -80,3 +80,10 @@ def test_lazy_names_are_the_submodules_own_objects():
         cache_class,
         from_spec_function,
     )
+
+
+def test_importing_the_runs_package_loads_no_agent_simulator_or_heavy_library():
+    loaded = loaded_after("import ive.runs; from ive.runs import ExploreConfig, RunStore")
+    layers = [name for name in loaded if name.startswith(("ive.agent.", "ive.sim", "ive.rl", "ive.methods"))]
+    heavy = [name for name in loaded if name.split(".")[0] in (*HEAVY, "pybullet", "torch", "matplotlib", "gymnasium")]
+    assert layers == [] and heavy == []
