@@ -319,10 +319,12 @@ class SymbolicExplorer:
     one threshold and a new stack (new at all of them) outweighs a nudge (new in its distances only).
     The i-th imagined graph is weighted by `discount`**i and by the predicted chance that the plan
     gets that far (a skill that fails finds nothing new), plus a small bonus for its edit distance to
-    the nearest stored graph. It proposes the best plan whose first skill the action tools can plan in
-    this view (`feasible`, asked about the best `feasibility_checks` only) and that the Verifier has
-    not rejected earlier in the step. Without memory (the ablation), only the current graph counts
-    as seen.
+    the nearest stored graph. It proposes the best plan that the Verifier has not rejected earlier in
+    the step (the step's plans are ranked once) and, given `feasible`, whose first skill the action
+    tools can plan in this view (asking about the best `feasibility_checks` only). The IVE loop leaves
+    feasibility to its Verifier, where the paper puts physical checks, so that the ablation without a
+    verifier measures what they are worth. Without memory (the ablation), only the current graph
+    counts as seen.
 
     The default lookahead is 1 (replan after every skill from a fresh observation), which explored
     better and faster than imagining further ahead (BENCHMARKS.md, design measurements).
