@@ -1,11 +1,15 @@
 """Speed of the tabletop simulator (reset, one pick-place, both camera views) and what its settings trade.
 
-Run: ``python benchmarks/bench_sim.py [--repeats N] [--iterations 10,20,30]``. Targets (issue 3,
-5 objects, default cameras): pick-place < 60 ms, reset < 150 ms, both views (RGB + depth +
-segmentation) < 15 ms. VimaBench on the same kind of machine: reset 0.65 s, step 0.43-0.55 s,
+Run: ``python benchmarks/bench_sim.py [--repeats N] [--iterations 10,20,30] [--image-sizes 128x256,512x1024]
+[--only-images]``. Targets (issue 3, 5 objects, default cameras): pick-place < 60 ms, reset < 150 ms,
+both views (RGB + depth + segmentation) < 15 ms. VimaBench on the same kind of machine: reset 0.65 s, step 0.43-0.55 s,
 views 22 ms. Each figure is the median over `--repeats` runs, as wall-clock time and as this
 process's CPU time (the latter is what to compare when other work shares the machine). Reset
 includes rendering the first observation.
+
+The image-size part (``--image-sizes``) measures what ``--image-size`` costs per interaction: both views
+rendered at each size for the model (the simulator's own 128 x 256 is the baseline, in the same run), their PNG
+encoding and bytes, and the grid overlay drawn over the top view.
 
 The fidelity part measures what the physics shortcuts cost: after each of 150 random pick-places
 (an object dropped near another, where toppling happens), every object is woken and simulated one
@@ -27,6 +31,7 @@ from ive.sim import PhysicsConfig, TabletopEnv
 from ive.sim._bullet import pybullet as p
 from ive.sim.bodies import set_asleep
 from ive.sim.env import DEFAULT_PHYSICS
+from ive.world import parse_image_size
 
 
 def timed(fn: Callable[..., object], *args: object) -> tuple[float, float]:
@@ -90,6 +95,37 @@ def bench(repeats: int, preset: str | None) -> list[str]:
     ]
 
 
+def bench_image_sizes(sizes: list[tuple[int, int]], repeats: int) -> list[str]:
+    """Per size: both views rendered for a model (`TabletopEnv.render_views(size)`), their PNG encoding, and the
+    grid overlay over the top view (what one request's images cost); the scene changes between repeats."""
+    from ive.agent.images import png_bytes
+    from ive.sim import grid_overlay
+
+    env = TabletopEnv(preset="vima5", seed=0)
+    lines = ["images a model is shown (vima5, both views; 128x256 is the simulator's own):"]
+    for size in sizes:
+        env.render_views(size)  # the cameras at this size are built once (their backdrop), then cached
+        renders, encodes, grids, nbytes = [], [], [], []
+        for i in range(repeats):
+            env.reset(i)
+            wall, cpu = time.perf_counter(), time.process_time()
+            views = env.render_views(size)
+            renders.append((time.perf_counter() - wall, time.process_time() - cpu))
+            wall, cpu = time.perf_counter(), time.process_time()
+            pngs = [png_bytes(view.rgb) for view in views.values()]
+            encodes.append((time.perf_counter() - wall, time.process_time() - cpu))
+            nbytes.append(sum(len(png) for png in pngs))
+            grids.append(timed(grid_overlay, views["top"]))
+        label = f"{size[0]}x{size[1]}"
+        lines += [
+            summary(f"  {label} render both views", renders),
+            summary(f"  {label} PNG-encode both ({statistics.median(nbytes) / 1024:.0f} KiB)", encodes),
+            summary(f"  {label} grid overlay over the top view", grids),
+        ]
+    env.close()
+    return lines
+
+
 def fidelity(physics: PhysicsConfig, scenes: int = 6, steps: int = 25) -> str:
     """Drift (mm) of objects in one more simulated second after each primitive, and the step time."""
     rng = np.random.default_rng(0)
@@ -128,7 +164,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=60)
     parser.add_argument("--iterations", default="", help="solver iteration counts to compare, e.g. 10,20,30")
+    parser.add_argument(
+        "--image-sizes",
+        default="128x256,256x512,512x1024",
+        help="sizes of the views a model is shown to time (HxW, comma-separated; empty to skip)",
+    )
+    parser.add_argument("--only-images", action="store_true", help="time the image sizes alone")
     args = parser.parse_args()
+    sizes = [parse_image_size(text) for text in args.image_sizes.split(",") if text.strip()]
+    if sizes:
+        print("\n".join(bench_image_sizes(sizes, max(5, args.repeats // 3))), flush=True)
+        print()
+    if args.only_images:
+        return
     for preset in ("vima5", None):
         print("\n".join(bench(args.repeats, preset)))
         print()

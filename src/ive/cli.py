@@ -79,16 +79,34 @@ def explore(
         typer.Option(
             help="The method: ive (imagine-verify-execute), random (random tool selector), rule, no-memory, "
             "no-verifier (ablations, combined with '+'), sac-rnd, sac-re3 (RL baselines, extra 'rl'), or any "
-            "registered method."
+            "registered method; backends may follow '@' as in ive compare (ive@gpt-4o, ive@explorer=gpt-4o)."
         ),
     ] = "ive",
-    explorer: Annotated[
-        str | None,
-        typer.Option(help="'auto' (VLM if --model, else symbolic), 'symbolic', 'vlm', 'rule' or 'random'."),
-    ] = None,
     model: Annotated[
         str | None,
-        typer.Option(help="Model backend spec: gpt-4o, ollama:qwen2.5vl, vllm:M@URL, llamacpp:PATH, replay:DIR."),
+        typer.Option(
+            help="Model backend spec for every module (the paper's VLM describer, explorer and verifier): gpt-4o, "
+            "ollama:qwen2.5vl, vllm:M@URL, llama-server:M, openai-compat:M@URL, llamacpp:PATH, replay:DIR. "
+            "--describer, --explorer and --verifier override it per module."
+        ),
+    ] = None,
+    describer: Annotated[
+        str | None,
+        typer.Option(help="The scene describer: 'perception' (offline, the default) or a model spec (as --model)."),
+    ] = None,
+    explorer: Annotated[
+        str | None,
+        typer.Option(
+            help="The explorer: 'symbolic' (offline, the default), 'rule', 'random' (the random tool selector) or a "
+            "model spec (as --model; 'vlm' is --model's)."
+        ),
+    ] = None,
+    verifier: Annotated[
+        str | None,
+        typer.Option(
+            help="The verifier: 'symbolic' (offline, the default), a model spec (as --model), or 'none' "
+            "(= --no-verifier)."
+        ),
     ] = None,
     tools: Annotated[
         str | None,
@@ -128,8 +146,45 @@ def explore(
         int | None,
         typer.Option(help="Stop after this many cycles in a row in which a model module produced nothing usable (3)."),
     ] = None,
+    max_calls: Annotated[
+        str | None,
+        typer.Option(
+            help="Stop the run, resumably, after the interaction in which its model calls reach N (every request "
+            "counts, failed and replayed ones too).",
+            metavar="N",
+        ),
+    ] = None,
+    max_cost: Annotated[
+        float | None,
+        typer.Option(
+            help="Stop the run, resumably, after the interaction in which its model calls' cost at OpenAI's list "
+            "prices reaches USD (backends without a price, e.g. local servers, cost 0: a warning says so).",
+            metavar="USD",
+        ),
+    ] = None,
+    scene_as_text: Annotated[
+        bool,
+        typer.Option(
+            "--scene-as-text",
+            help="For a text-only model (e.g. llamacpp:gemma3-270m): send no images; a model describer reads the "
+            "views' measured geometry as text, a model explorer and verifier the objects' places, occupied grid "
+            "cells and the perceived scene graph.",
+        ),
+    ] = False,
+    image_size: Annotated[
+        str | None,
+        typer.Option(
+            help="Size of the camera views (and grid overlay) a model is shown: HEIGHTxWIDTH (512x1024) or a scale "
+            "of the simulator's 128x256 (4x); perception keeps the simulator's own.",
+            metavar="HxW",
+        ),
+    ] = None,
     resume: Annotated[
-        Path | None, typer.Option(help="Continue the interrupted run in this directory (other options ignored).")
+        Path | None,
+        typer.Option(
+            help="Continue the interrupted or stopped run in this directory with its own settings (other options "
+            "ignored), except --max-cost and --max-calls, which set new limits."
+        ),
     ] = None,
 ) -> None:
     """Explore a tabletop scene and record the run: store, frames, metrics.json and plots.
@@ -137,25 +192,30 @@ def explore(
     With no model configured this runs the embedded offline symbolic reasoner (no API key, no server,
     no GPU). Interrupt with Ctrl-C at any time and continue with --resume DIR: the run goes on exactly
     as it would have. A run whose model produces nothing usable for --max-failed-cycles cycles stops
-    with exit code 1.
+    with exit code 1. A run that reaches --max-calls or --max-cost stops after that interaction with
+    exit code 0, saying so; continue it with --resume DIR and a higher limit.
     """
     from ive.methods import RunError, check_config, config_for, method_name, parse_method
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
-    from ive.methods.run import check_models, check_out
+    from ive.methods.loop import MAX_CALLS_LIMIT, unenforced_limits
+    from ive.methods.run import check_models, check_out, resumed_config
     from ive.models.base import ModelError
-    from ive.runs.config import ConfigError, ExploreConfig
-    from ive.runs.recorder import CONFIG_FILE
+    from ive.runs.config import ConfigError
     from ive.runs.store import RunStoreError
 
     target: Path | None = resume
     try:
+        limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, MAX_CALLS_LIMIT)}
+        limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
         if resume is not None:
-            config = ExploreConfig.load(resume / CONFIG_FILE)
+            config = resumed_config(resume, limits)
         else:
             knobs = {
-                "explorer": explorer,
                 "model": model,
+                "describer": describer,
+                "explorer": explorer,
+                "verifier": verifier,
                 "tools": tuple(t.strip() for t in tools.split(",") if t.strip()) if tools is not None else None,
                 "max_skills": max_skills,
                 "lookahead": lookahead,
@@ -168,6 +228,8 @@ def explore(
                 "model_timeout": timeout,
                 "model_retries": retries,
                 "max_failed_cycles": max_failed_cycles,
+                **limits,
+                **_model_views(scene_as_text, image_size),
             }
             knobs = {k: v for k, v in knobs.items() if v is not None}
             method = parse_method(agent)
@@ -194,9 +256,14 @@ def explore(
                 target = Path("runs") / f"{datetime.now():%Y%m%d-%H%M%S}-{stem}"
         check_config(config)  # before the banner: a run that cannot start says so first, and creates nothing
         check_models(config)
+        for note in unenforced_limits(config.agent):
+            console.print(f"[bold yellow]warning:[/] {escape(note)}", highlight=False, soft_wrap=True)
         _banner(config, target, resuming=resume is not None)
-        with _progress(config.steps) as update:
-            result = run_resume(target, update) if resume is not None else run_explore(config, target, update)
+        with _progress(config.steps, models=not config.offline) as update:
+            if resume is not None:
+                result = run_resume(target, update, limits=limits)
+            else:
+                result = run_explore(config, target, update)
     except (ConfigError, RunStoreError, ValueError) as error:
         _fail(str(error))
     except (RunError, ModelError) as error:
@@ -209,7 +276,7 @@ def explore(
     except KeyboardInterrupt:
         console.print(f"\ninterrupted; continue with: ive explore --resume {target}")
         raise typer.Exit(code=130) from None
-    _print_result(result)
+    _print_result(result, config)
 
 
 _KNOB_FLAGS = {
@@ -218,6 +285,7 @@ _KNOB_FLAGS = {
     "use_verifier": "--no-verifier",
     "model_timeout": "--timeout",
     "model_retries": "--retries",
+    "model": "--model",
 }
 
 
@@ -252,38 +320,71 @@ def _banner(config, target: Path, resuming: bool) -> None:
 
     verb = "resuming" if resuming else "exploring"
     agent = config.agent
-    if not config.offline:
-        brain = f"model [cyan]{agent.model_label}[/]"
-    elif isinstance(agent, LoopAgent) and agent.explorer == "random":
+    limits = ""
+    if isinstance(agent, LoopAgent) and agent.explorer == "random":
         brain = "random tool selector"
+    elif isinstance(agent, LoopAgent) and agent.backends:
+        used = {m: v for m, v in agent.modules.items() if v != "none"}
+        if agent.model and set(agent.backends) == set(used):
+            brain = f"model [cyan]{escape(agent.model)}[/]"
+        else:
+            brain = ", ".join(
+                f"{m} [cyan]{escape(v)}[/]" if m in agent.backends else f"{m} {v} (offline)" for m, v in used.items()
+            )
+        stops = [f"{agent.max_calls:,} model calls" if agent.max_calls else "", _usd(agent.max_cost)]
+        limits = f"; stops at {' or '.join(x for x in stops if x)}" if any(stops) else ""
     elif isinstance(agent, LoopAgent):
         brain = "[yellow]offline symbolic reasoner (no VLM)[/]"
+    elif not config.offline:
+        brain = f"model [cyan]{escape(str(agent.model_label))}[/]"
     elif agent.kind == "rl":
         brain = "SAC with an intrinsic reward (no VLM)"
     else:
         brain = f"{agent.kind} agent (no VLM)"
+    views = f"; {agent.model_views_label}" if getattr(agent, "model_views_label", "") else ""
     console.print(
-        f"ive: {verb} [bold]{method_name(agent)}[/] on {config.world.scene}, {config.steps} interactions, "
-        f"seed {config.seed}; {brain}\nrun directory: {target}",
+        f"ive: {verb} [bold]{escape(method_name(agent))}[/] on {config.world.scene}, {config.steps} interactions, "
+        f"seed {config.seed}; {brain}{limits}{views}\nrun directory: {target}",
         highlight=False,
+        soft_wrap=True,
     )
 
 
-class _progress:
-    """A Rich progress bar fed by the library's progress callback."""
+def _model_views(scene_as_text: bool, image_size: str | None) -> dict:
+    """The loop's knobs for what a model is shown (`LoopAgent.scene_as_text`, `image_size`), as given."""
+    from ive.runs.config import ConfigError
+    from ive.world import parse_image_size
 
-    def __init__(self, total: int) -> None:
+    knobs: dict = {"scene_as_text": True} if scene_as_text else {}
+    if image_size is not None:
+        try:
+            knobs["image_size"] = parse_image_size(image_size)
+        except ValueError as error:
+            raise ConfigError(f"--image-size: {error}") from None
+    return knobs
+
+
+def _usd(value: float | None) -> str:
+    from ive.methods.loop import usd
+
+    return "" if value is None else usd(value)
+
+
+class _progress:
+    """A Rich progress bar fed by the library's progress callback (with model calls, tokens and cost so far
+    for a run with a model)."""
+
+    def __init__(self, total: int, models: bool = False) -> None:
+        columns = [TextColumn("[bold]steps"), BarColumn(), MofNCompleteColumn()]
+        columns.append(TextColumn("unique graphs {task.fields[unique]}  failures {task.fields[failures]}"))
+        if models:
+            columns.append(
+                TextColumn("model calls {task.fields[calls]}  tokens {task.fields[tokens]}  {task.fields[cost]}")
+            )
         self.bar = Progress(
-            TextColumn("[bold]steps"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("unique graphs {task.fields[unique]}  failures {task.fields[failures]}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=console,
-            disable=not sys.stderr.isatty(),
+            *columns, TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=not sys.stderr.isatty()
         )
-        self.task = self.bar.add_task("explore", total=total, unique=0, failures=0)
+        self.task = self.bar.add_task("explore", total=total, unique=0, failures=0, calls=0, tokens=0, cost="")
 
     def __enter__(self):
         self.bar.start()
@@ -293,20 +394,41 @@ class _progress:
         self.bar.stop()
 
     def update(self, progress) -> None:
-        self.bar.update(self.task, completed=progress.step, unique=progress.unique_graphs, failures=progress.failures)
+        self.bar.update(
+            self.task,
+            completed=progress.step,
+            unique=progress.unique_graphs,
+            failures=progress.failures,
+            calls=f"{progress.model_calls:,}",
+            tokens=f"{progress.tokens:,}",
+            cost="cost " + _usd(progress.cost_usd) if progress.cost_usd is not None else "",
+        )
 
 
-def _print_result(result) -> None:
+def _print_result(result, config=None) -> None:
     m = result.metrics
     model = ""
     if m.get("model_calls"):
+        cost = m.get("cost_usd")
         model = (
             f"; model: {m['model_calls']} calls, {m['failed_model_calls']} failed, "
-            f"{m.get('model_fallback_cycles', 0)} fallback cycles (no usable plan)"
+            f"{m.get('model_fallback_cycles', 0)} fallback cycles (no usable plan), "
+            f"{m.get('prompt_tokens', 0) + m.get('completion_tokens', 0):,} tokens"
+            + (f", {_usd(cost)}" if cost is not None else "")
+        )
+    if result.stopped:
+        which = "cost" if result.stopped.startswith("max-cost") else "call"
+        total = f" of {config.steps}" if config is not None else ""
+        console.print(
+            f"[bold yellow]stopped at the {which} limit:[/] {escape(result.stopped)}, after "
+            f"{m['interactions']}{total} interactions",
+            highlight=False,
+            soft_wrap=True,
         )
     console.print(
-        f"done: {m['interactions']} interactions, {m['unique_scene_graphs']} unique scene graphs, "
-        f"entropy {m['state_entropy']:.2f} nats, {m['failures']} failed skills{model}, {m['wall_s']:.1f} s",
+        f"{'stopped' if result.stopped else 'done'}: {m['interactions']} interactions, "
+        f"{m['unique_scene_graphs']} unique scene graphs, entropy {m['state_entropy']:.2f} nats, "
+        f"{m['failures']} failed skills{model}, {m['wall_s']:.1f} s",
         highlight=False,
         soft_wrap=True,
     )
@@ -314,6 +436,11 @@ def _print_result(result) -> None:
     typer.echo(f"metrics: {result.out / 'metrics.json'}")
     for plot in result.plots:
         typer.echo(f"plot:    {plot}")
+    if result.stopped:
+        flag = "--max-cost" if result.stopped.startswith("max-cost") else "--max-calls"
+        console.print(
+            f"continue with: ive explore --resume {result.out} {flag} HIGHER", highlight=False, soft_wrap=True
+        )
 
 
 @app.command()
@@ -325,8 +452,9 @@ def compare(
         str,
         typer.Option(
             help="Comma-separated methods: ive, random, no-memory, no-verifier, rule, sac-rnd, sac-re3 (extra 'rl'); "
-            "ablations combine with '+'; a model backend follows '@' (ive@gpt-4o, ive@ollama:qwen2.5vl, "
-            "ive@replay:DIR)."
+            "ablations combine with '+'; model backends follow '@', one for every module (ive@gpt-4o, "
+            "ive@ollama:qwen2.5vl, ive@replay:DIR) or per module (ive@explorer=gpt-4o, "
+            "ive@describer=ollama:qwen2.5vl,explorer=gpt-4o)."
         ),
     ] = "ive,random",
     seeds: Annotated[str, typer.Option(help="A count (3: seeds 0-2), a list (0,4,7) or a range (5-9).")] = "3",
@@ -362,19 +490,45 @@ def compare(
     empowerment_states: Annotated[
         int, typer.Option(help="Visited states per run to sample empowerment from (0 skips it).")
     ] = 16,
+    max_calls: Annotated[
+        str | None,
+        typer.Option(
+            help="Per run of a method with a model: stop it after the interaction in which its model calls reach N.",
+            metavar="N",
+        ),
+    ] = None,
+    max_cost: Annotated[
+        float | None,
+        typer.Option(
+            help="Per run of a method with a model: stop it after the interaction in which its calls' cost at list "
+            "price reaches USD.",
+            metavar="USD",
+        ),
+    ] = None,
+    scene_as_text: Annotated[
+        bool, typer.Option("--scene-as-text", help="Methods with a model: text-only, no images (as ive explore).")
+    ] = False,
+    image_size: Annotated[
+        str | None,
+        typer.Option(help="Methods with a model: the size of the views they are shown (as explore).", metavar="HxW"),
+    ] = None,
 ) -> None:
     """Run several methods over several seeds, then write a table (Markdown, CSV) and the paper's figures.
 
     Finished runs are skipped and interrupted ones resumed, so rerunning the same command resumes a
-    comparison. A failed run is reported and leaves the others be.
+    comparison. A failed run is reported and leaves the others be. A run stopped at --max-calls or
+    --max-cost is left out of the table; rerun with a higher limit to finish it.
     """
     from ive.compare import CompareError, parse_methods, parse_seeds
     from ive.compare import compare as run_compare
     from ive.runs.config import ConfigError
 
     try:
+        limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, 1_000_000_000)}
+        limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
         method_list = parse_methods(methods)
         seed_spec = parse_seeds(seeds)
+        _warn_unenforced(method_list, limits)
         with _JobProgress() as update:
             result = run_compare(
                 method_list,
@@ -388,7 +542,7 @@ def compare(
                 save_frames=frames,
                 episode_length=episode_length,
                 on_progress=update,
-                options={"n_objects": n_objects, "oracle": oracle},
+                options={"n_objects": n_objects, "oracle": oracle, **limits, **_model_views(scene_as_text, image_size)},
                 rl_pretrain_steps=pretrain_steps,
                 oracles=oracles,
                 empowerment_states=empowerment_states,
@@ -406,12 +560,28 @@ def compare(
         from ive.report import write_report
 
         typer.echo(f"report:  {write_report(out)}")
+    for job in (j for j in result.jobs if j.status == "stopped"):
+        console.print(f"[bold yellow]stopped:[/] {job.method} seed {job.seed}: {escape(job.error)}", highlight=False)
     if result.failed:
         for job in result.failed:
             first_line = (job.error or "failed").splitlines()[0]
             console.print(f"[bold red]failed:[/] {job.method} seed {job.seed}: {first_line}", highlight=False)
         console.print(f"rerun to retry; details in {out / 'comparison.json'}")
         raise typer.Exit(code=1)
+
+
+def _warn_unenforced(methods: list[str], limits: dict) -> None:
+    """A warning for each method with a model whose limits `ive.methods.loop.unenforced_limits` cannot enforce."""
+    from ive.compare import method_agent
+    from ive.methods.loop import unenforced_limits
+
+    for method in methods if limits else ():
+        agent = method_agent(method)
+        if getattr(agent, "models", ()):
+            for note in unenforced_limits(agent.replace(**limits)):
+                console.print(
+                    f"[bold yellow]warning:[/] {escape(method)}: {escape(note)}", highlight=False, soft_wrap=True
+                )
 
 
 class _JobProgress:

@@ -45,10 +45,11 @@ from ive.compare import (
     summarize_metrics,
 )
 from ive.methods import method_name
+from ive.methods.loop import usd
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, RunStore, RunStoreError, StepRecord
-from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics
+from ive.runs.summary import METRICS_FILE, metrics_of, plot_entropy, plot_growth, read_metrics, stopped_message
 from ive.scene.graph import SceneGraphError, parse_recorded
 
 REPORT_FILE = "report.html"
@@ -244,7 +245,7 @@ def _read_run(out: Path) -> _Run:
     except ConfigError:
         config = None
     with RunStore.open(out / STORE_FILE) as store:
-        meta = {key: store.get_meta(key) for key in ("method", "started", "version")}
+        meta = {key: store.get_meta(key) for key in ("method", "started", "version", "stopped", "limit_changes")}
         if config is None and store.config:
             try:
                 config = ExploreConfig.from_dict(store.config)
@@ -257,7 +258,8 @@ def _read_run(out: Path) -> _Run:
         metrics = read_metrics(out)
         if metrics is None and steps and config is not None:  # an interrupted run: its metrics so far
             method = store.get_meta("method") or method_name(config.agent)
-            metrics = metrics_of(config, steps, cycles, episodes, store.call_totals(), method=method)
+            stopped = stopped_message(store)
+            metrics = metrics_of(config, steps, cycles, episodes, store.call_totals(), method=method, stopped=stopped)
     complete = (
         metrics is not None
         and config is not None
@@ -273,6 +275,9 @@ def run_page(out: Path) -> str:
     method = run.meta.get("method") or (method_name(run.config.agent) if run.config else "run")
     total = run.config.steps if run.config else len(run.steps)
     status = "complete" if run.complete else f"interrupted: {len(run.steps)} of {total} interactions"
+    stopped = run.meta.get("stopped")
+    if not run.complete and isinstance(stopped, dict) and stopped.get("message"):
+        status = f"stopped at a limit ({stopped['message']}): {len(run.steps)} of {total} interactions"
     body = [
         f"<h1>Run report: {_e(method)}</h1>",
         f'<p class="sub">{_e(run.out.resolve().name)} · {_e(status)} · started {_e(run.meta.get("started") or "?")}'
@@ -314,11 +319,34 @@ def _run_summary(run: _Run) -> list[str]:
     return [
         "<h2>Metrics</h2>",
         '<p class="sub">Appendix A metrics on the evaluation scene graphs (never shown to the agent).</p>',
+        *_modules_line(run),
         _cards(cards),
         '<details class="inner"><summary>All metrics</summary><div class="body">',
         _table(("metric", "value"), rows, (False, True)),
         "</div></details>",
     ]
+
+
+def _modules_line(run: _Run) -> list[str]:
+    """Which implementation or model backend each module used, and the run's limits, as one line."""
+    modules = (run.metrics or {}).get("modules") or dict(getattr(run.config.agent, "modules", {}) if run.config else {})
+    if not modules:
+        return []
+    agent = run.config.agent if run.config else None
+    used = getattr(agent, "backends", {}) or {}
+    parts = [
+        f"{_e(module)}: <b>{_e(choice)}</b>" + ("" if module in used or choice == "none" else " (offline)")
+        for module, choice in modules.items()
+    ]
+    limits = (run.metrics or {}).get("limits") or {}
+    if limits.get("max_calls") is not None:
+        parts.append(f"at most {limits['max_calls']:,} model calls")
+    if limits.get("max_cost") is not None:
+        parts.append(f"at most {usd(limits['max_cost'])}")
+    changes = run.meta.get("limit_changes") or []
+    if changes:
+        parts.append(f"limits changed on resume {len(changes)}×")
+    return [f'<p class="sub">{" · ".join(parts)}</p>']
 
 
 def _run_figures(run: _Run) -> list[str]:

@@ -10,6 +10,9 @@ Two protocols, and the plain data types they exchange:
 - `RestorableWorld`: a `GroundTruth` that can also save its exact state and be put back in it, which
   is what makes a resumed run continue exactly as an uninterrupted one would (optional: a world
   without it still runs and resumes, from recorded poses, approximately).
+- `RendersViews`: a world that can render its camera views at another image size, for the views a
+  model is shown (`--image-size`); `ModelViewRobot` puts such views into each `Observation`
+  (`Observation.model_views`), upsampling the world's own views where it cannot render them.
 
 Nothing here knows about PyBullet, models or agents, so the agent and the action tools can drive
 either kind of world without change.
@@ -17,6 +20,7 @@ either kind of world without change.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, overload, runtime_checkable
@@ -27,6 +31,8 @@ from ive.scene.graph import BEHIND, IN_FRONT_OF, TO_THE_LEFT_OF, TO_THE_RIGHT_OF
 
 if TYPE_CHECKING:
     from ive.scene.graph import SceneGraph
+
+logger = logging.getLogger(__name__)
 
 BACKGROUND_ID = -1
 """Segmentation value of pixels that show no object (table, floor, robot)."""
@@ -189,16 +195,25 @@ class Observation:
     `objects` maps each object's name to its id in the segmentation images. This is what a real
     perception stack provides too (a detector/segmenter gives named masks); it is not ground truth
     about poses.
+
+    `model_views` are the same cameras at the moment of `views`, at the image size a model is shown
+    (`ModelViewRobot`, `--image-size`), by name; empty when a model sees `views` themselves.
+    Perception and the action tools read `views` only.
     """
 
     views: Mapping[str, CameraView]
     objects: Mapping[str, int]
+    model_views: Mapping[str, CameraView] = field(default_factory=dict)
 
     def view(self, name: str) -> CameraView:
         try:
             return self.views[name]
         except KeyError:
             raise KeyError(f"no camera view {name!r}; have {sorted(self.views)}") from None
+
+    def model_view(self, name: str) -> CameraView:
+        """The view `name` as a model is shown it: its `model_views` entry, else the view itself."""
+        return self.model_views.get(name) or self.view(name)
 
     @property
     def top(self) -> CameraView:
@@ -337,3 +352,134 @@ class RestorableWorld(GroundTruth, Protocol):
     def save_state(self) -> bytes: ...
 
     def restore_state(self, state: bytes) -> None: ...
+
+
+# --- the views a model is shown ----------------------------------------------------------------------
+
+ImageSize = tuple[int, int]
+"""An image size as (height, width) in pixels, as the simulator's 128 x 256."""
+
+MIN_IMAGE_SIDE = 16
+MAX_IMAGE_SIDE = 2048
+"""The sides an image size for a model may have (GPT-4o, for one, scales anything larger down to 2048)."""
+
+
+def check_image_size(size: object) -> ImageSize:
+    """`size` as an (height, width) pair of whole pixels in [`MIN_IMAGE_SIDE`, `MAX_IMAGE_SIDE`];
+    ValueError saying what was expected otherwise."""
+    if (
+        not isinstance(size, tuple | list)
+        or len(size) != 2
+        or not all(isinstance(side, int) and not isinstance(side, bool) for side in size)
+    ):
+        raise ValueError(f"an image size is (height, width) in whole pixels, e.g. (512, 1024); got {size!r}")
+    height, width = size
+    if not all(MIN_IMAGE_SIDE <= side <= MAX_IMAGE_SIDE for side in (height, width)):
+        raise ValueError(
+            f"an image size's sides must be {MIN_IMAGE_SIDE} to {MAX_IMAGE_SIDE} pixels, got {height} x {width}"
+        )
+    return (height, width)
+
+
+def parse_image_size(text: str, base: ImageSize = (128, 256)) -> ImageSize:
+    """``"512x1024"`` (height x width, as the simulator's 128 x 256 is written) or a whole scale of `base`
+    (``"4x"``, ``"x4"`` or ``"4"``: 512 x 1024 for the simulator's size); ValueError quoting `text` otherwise."""
+    cleaned = text.strip().lower().replace(" ", "").replace("×", "x")
+    parts = cleaned.split("x")
+    largest = MAX_IMAGE_SIDE // max(base)
+    expected = f"HEIGHTxWIDTH (e.g. 512x1024) or a whole scale 1-{largest} of {base[0]}x{base[1]} (e.g. 4x)"
+    if len(parts) == 2 and all(part.lstrip("-").isdigit() for part in parts):
+        try:
+            return check_image_size((int(parts[0]), int(parts[1])))
+        except ValueError as error:
+            raise ValueError(f"image size {text!r}: {error}") from None
+    scale = "".join(parts) if len(parts) <= 2 else ""
+    if scale.isdigit() and 1 <= int(scale) <= largest:
+        return check_image_size((base[0] * int(scale), base[1] * int(scale)))
+    raise ValueError(f"an image size is {expected}; got {text!r}")
+
+
+@runtime_checkable
+class RendersViews(Protocol):
+    """A world that can render its camera views at another image size than `observe()` gives.
+
+    - ``render_views(size)``: every camera's view of the scene now, rendered at `size` (height, width),
+      each a full `CameraView` whose intrinsics match its pixels. The cameras stay where they are (a
+      narrower image shows at least the width the camera showed before).
+
+    `ive.sim.TabletopEnv` implements it; a real robot usually cannot (a camera has one resolution), and
+    `ModelViewRobot` then upsamples its views instead.
+    """
+
+    def render_views(self, size: ImageSize) -> Mapping[str, CameraView]: ...
+
+
+def resize_view(view: CameraView, size: ImageSize) -> CameraView:
+    """`view` resampled to `size` (height, width) by nearest neighbour, intrinsics scaled to match: what a
+    model sees of a world that cannot render larger (no detail is added; pixels become blocks)."""
+    height, width = check_image_size(size)
+    old_height, old_width = view.shape
+    rows = np.minimum(((np.arange(height) + 0.5) * old_height / height).astype(np.intp), old_height - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * old_width / width).astype(np.intp), old_width - 1)
+    scale = np.diag([width / old_width, height / old_height, 1.0])
+    return CameraView(
+        view.name,
+        np.ascontiguousarray(view.rgb[rows][:, cols]),
+        np.ascontiguousarray(view.depth[rows][:, cols]),
+        np.ascontiguousarray(view.segmentation[rows][:, cols]),
+        scale @ view.intrinsics,
+        view.world_from_camera.copy(),
+    )
+
+
+class ModelViewRobot:
+    """A `Robot` whose observations also carry every view at `size` for a model (`Observation.model_views`).
+
+    The views are rendered by the world at the moment of the observation when it `RendersViews`, else
+    resampled from its own views (`resize_view`; `upsampled` is then True, and a warning says so once).
+    The observation's `views`, which perception and the action tools read, are the world's own. An
+    observation is extended once (held while the world's observation is the same object).
+    """
+
+    def __init__(self, robot: Robot, size: ImageSize) -> None:
+        self.robot = robot
+        self.size = check_image_size(size)
+        self.upsampled = not isinstance(robot, RendersViews)
+        self._last: tuple[Observation, Observation] | None = None
+        self._warned = False
+
+    @property
+    def objects(self) -> tuple[str, ...]:
+        return self.robot.objects
+
+    def observe(self) -> Observation:
+        """The world's observation, with its views at `size` in `model_views`."""
+        seen = self.robot.observe()
+        if self._last is not None and self._last[0] is seen:
+            return self._last[1]
+        if self.upsampled:
+            self._warn(seen)
+            views = {name: resize_view(view, self.size) for name, view in seen.views.items()}
+        else:
+            views = dict(self.robot.render_views(self.size))  # type: ignore[attr-defined]
+        extended = Observation(seen.views, seen.objects, views)
+        self._last = (seen, extended)
+        return extended
+
+    def pick_place(
+        self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
+    ) -> PickPlaceResult:
+        return self.robot.pick_place(pick_xy, place_xy, rotation)
+
+    def _warn(self, seen: Observation) -> None:
+        if self._warned:
+            return
+        self._warned = True
+        own = ", ".join(f"{name} {v.shape[0]}x{v.shape[1]}" for name, v in seen.views.items())
+        logger.warning(
+            "%s cannot render its views at %dx%d (it has no render_views(size)): the model is shown its own "
+            "views (%s) resampled, which adds no detail",
+            type(self.robot).__name__,
+            *self.size,
+            own,
+        )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from ive.models.base import ChatModel
+from ive.models.base import ChatModel, ImagePart
 from ive.scene.graph import DEFAULT_RELATIONS, RelationVocabulary, SceneGraph
 from ive.world import Observation
 
@@ -16,6 +16,7 @@ from .conversation import Conversation, OnCall
 from .images import view_images, with_images_note
 from .parsing import read_describer_reply
 from .prompting import objects_block, qna_block, render
+from .scene_text import SceneText
 from .types import ModelCall
 
 
@@ -23,9 +24,12 @@ class VLMDescriber:
     """`Describer` that asks a vision-language model for the scene graph of the current views.
 
     One user turn carries the rendered describer prompt and every camera view (PNG, top then
-    front); the reply's ``<start_graph>`` block is read over `objects`. An unusable reply is
-    re-asked with its parse error up to `max_reasks` times, then `describe` raises `ModuleFailed`.
-    `last_calls` holds the latest `describe`'s model calls; `on_call` receives each as it is made.
+    front; at the observation's `model_views` size when it has them); the reply's ``<start_graph>``
+    block is read over `objects`. With `scene_text` (a text-only model) no image is sent: the turn
+    ends with the views' measured geometry as text instead (`SceneText.geometry`), no relations. An
+    unusable reply is re-asked with its parse error up to `max_reasks` times, then `describe` raises
+    `ModuleFailed`. `last_calls` holds the latest `describe`'s model calls; `on_call` receives each
+    as it is made.
     """
 
     module = "describer"
@@ -41,9 +45,11 @@ class VLMDescriber:
         max_tokens: int = 2048,
         grammar: str | None = None,
         on_call: OnCall | None = None,
+        scene_text: SceneText | None = None,
     ) -> None:
         self.objects = tuple(objects)
         self.relations = relations
+        self.scene_text = scene_text
         self.conversation = Conversation(model, self.module, max_reasks, temperature, max_tokens, grammar, on_call)
 
     @property
@@ -57,10 +63,17 @@ class VLMDescriber:
             "describer", global_objects_here=objects_block(objects), qna_for_object_relation=qna_block(objects)
         )
 
+    def turn(self, observation: Observation) -> tuple[str, tuple[ImagePart, ...]]:
+        """What `describe` sends for `observation`: the prompt's text and the images (none with `scene_text`)."""
+        if self.scene_text is not None:
+            return f"{self.prompt().rstrip()}\n---\n{self.scene_text.geometry(observation)}", ()
+        images = view_images(observation)
+        return with_images_note(self.prompt(), images), images
+
     def describe(self, observation: Observation) -> SceneGraph:
         """The scene graph G_t of `observation`; raises `ModuleFailed` when no reply could be used."""
-        images = view_images(observation)
-        return self.conversation.ask(with_images_note(self.prompt(), images), images, self._parse)
+        text, images = self.turn(observation)
+        return self.conversation.ask(text, images, self._parse)
 
     def _parse(self, reply: str) -> tuple[SceneGraph, tuple[str, ...]]:
         reading = read_describer_reply(reply, self.objects, self.relations)

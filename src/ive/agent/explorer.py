@@ -28,6 +28,7 @@ from .prompting import (
     render,
     scene_graph_history_block,
 )
+from .scene_text import SceneText
 from .types import ExplorerContext, ModelCall, Proposal
 
 GridRenderer = Callable[[Observation], np.ndarray]
@@ -44,8 +45,11 @@ class VLMExplorer:
 
     One user turn carries the rendered explorer prompt (current graph, retrieved graphs, action
     history, action types from `tools`), the verifier's feedback on this step's rejected plans
-    when there is any, and the camera views; when the tools use grid cells, also the grid overlay
-    (`ExplorerContext.grid_image`, else `grid_renderer(observation)` if given). The reply is read
+    when there is any, and the camera views (at the observation's `model_views` size when it has
+    them); when the tools use grid cells, also the grid overlay (`ExplorerContext.grid_image`, else
+    `grid_renderer(observation)` if given). With `scene_text` (a text-only model) no image is sent:
+    the scene as text (`SceneText.scene`: places, occupied cells, perceived graph) comes after the
+    paper's prompt, before any feedback. The reply is read
     with `parse_explorer_reply` (skills cut to `max_skills`). Unusable replies are re-asked up to
     `max_reasks` times, then `propose` raises `ModuleFailed`. `last_calls` holds the latest
     `propose`'s model calls; `on_call` receives each as it is made.
@@ -67,6 +71,7 @@ class VLMExplorer:
         max_tokens: int = 2048,
         grammar: str | None = None,
         on_call: OnCall | None = None,
+        scene_text: SceneText | None = None,
     ) -> None:
         if max_skills < 1:
             raise ValueError(f"max_skills must be >= 1, got {max_skills}")
@@ -75,6 +80,7 @@ class VLMExplorer:
         self.max_skills = max_skills
         self.relations = relations
         self.grid_renderer = grid_renderer
+        self.scene_text = scene_text
         self.conversation = Conversation(model, self.module, max_reasks, temperature, max_tokens, grammar, on_call)
 
     @property
@@ -82,7 +88,8 @@ class VLMExplorer:
         return self.conversation.last_calls
 
     def prompt(self, context: ExplorerContext) -> str:
-        """The text of the explorer's turn for `context`: the paper's prompt, then any feedback."""
+        """The text of the explorer's turn for `context`: the paper's prompt, the scene as text (with
+        `scene_text`), then any feedback."""
         text = render(
             "explorer",
             num_steps_here=str(self.max_skills),
@@ -94,13 +101,18 @@ class VLMExplorer:
             action_sequence_example=action_sequence_example(self.tools),
             scenegraph_relations=relations_block(self.relations),
         )
+        if self.scene_text is not None:
+            text = f"{text.rstrip()}\n---\n{self.scene_text.scene(context.observation)}"
         if not context.feedback:
             return text
         feedback = render("explorer_feedback", verifier_feedback=feedback_block(context.feedback))
         return f"{text.rstrip()}\n---\n{feedback}"
 
     def images(self, context: ExplorerContext) -> tuple[ImagePart, ...]:
-        """The camera views, then the grid overlay when the tools use cells and one is available."""
+        """The camera views, then the grid overlay when the tools use cells and one is available; none
+        with `scene_text`."""
+        if self.scene_text is not None:
+            return ()
         parts = view_images(context.observation)
         if not uses_cells(self.tools):
             return parts

@@ -31,10 +31,11 @@ def png_bytes(rgb: np.ndarray) -> bytes:
 
 
 def view_images(observation: Observation) -> tuple[ImagePart, ...]:
-    """Every camera view's RGB image as a PNG part labelled with the view's name (top, front first)."""
+    """Every camera view's RGB image as a PNG part labelled with the view's name (top, front first), as a
+    model is shown it: at the observation's `model_views` size when it has them (`--image-size`)."""
     names = [n for n in VIEW_ORDER if n in observation.views]
     names += [n for n in observation.views if n not in names]
-    return tuple(ImagePart(png_bytes(observation.views[n].rgb), label=n) for n in names)
+    return tuple(ImagePart(png_bytes(observation.model_view(n).rgb), label=n) for n in names)
 
 
 def grid_image_part(grid_image: np.ndarray) -> ImagePart:

@@ -11,7 +11,9 @@ Placeholders by template (the paper's appendix "Prompts for IVE"):
   SCENEGRAPH_HISTORY, ACTION_HISTORY, ACTION_SEQUENCE_EXAMPLE, SCENEGRAPH_RELATIONS
 - ``verifier``: ACTION_TYPES, TRANSITION_HISTORY
 - ive's own additions: ``explorer_feedback`` (VERIFIER_FEEDBACK), ``verifier_plan``
-  (CURRENT_SCENE_GRAPH, DESIRED_SCENE_GRAPH, ACTION_SEQUENCE), ``reask`` (PARSE_ERROR)
+  (CURRENT_SCENE_GRAPH, DESIRED_SCENE_GRAPH, ACTION_SEQUENCE), ``reask`` (PARSE_ERROR), and for a
+  text-only model (`ive.agent.scene_text`) ``scene_as_text`` (TABLE, OBJECT_PLACES, OCCUPIED_CELLS,
+  PERCEIVED_SCENE_GRAPH) and ``scene_as_text_describer`` (TABLE, OBJECT_PLACES, CLOSE_CM, CLOSE_PAIRS)
 """
 
 from __future__ import annotations
@@ -33,7 +35,16 @@ PLACEHOLDER = re.compile(r"<([A-Z][A-Z0-9]*(?:_[A-Z0-9]+)*)>")
 COMMENT_PREFIX = "%%"
 """Template lines starting with this are comments (credits, notes) and are never sent to a model."""
 
-TEMPLATES = ("describer", "explorer", "verifier", "explorer_feedback", "verifier_plan", "reask")
+TEMPLATES = (
+    "describer",
+    "explorer",
+    "verifier",
+    "explorer_feedback",
+    "verifier_plan",
+    "reask",
+    "scene_as_text",
+    "scene_as_text_describer",
+)
 
 
 class PromptError(ValueError):

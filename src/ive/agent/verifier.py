@@ -15,6 +15,7 @@ from .conversation import Conversation, OnCall
 from .images import view_images, with_images_note
 from .parsing import parse_verifier_reply
 from .prompting import graph_block, render, skills_block, transition_history_block
+from .scene_text import SceneText
 from .types import ModelCall, Verdict, VerifierContext
 
 
@@ -23,8 +24,10 @@ class VLMVerifier:
 
     One user turn carries the rendered verifier prompt (action types from `tools`, the context's
     last h transitions), then the plan under review (ive's `verifier_plan` template: current graph,
-    desired graph, action sequence; the paper's prompt has no slot for them), and the camera views.
-    The reply is read with `parse_verifier_reply`. Unusable replies are re-asked up to `max_reasks`
+    desired graph, action sequence; the paper's prompt has no slot for them), and the camera views
+    (at the observation's `model_views` size when it has them). With `scene_text` (a text-only
+    model) no image is sent: the scene as text (`SceneText.scene`) comes between the paper's prompt
+    and the plan. The reply is read with `parse_verifier_reply`. Unusable replies are re-asked up to `max_reasks`
     times, then `verify` raises `ModuleFailed`. `last_calls` holds the latest `verify`'s model
     calls; `on_call` receives each as it is made. `history` bounds how many transitions are shown
     (the paper's h). `objects` is the scene's object list, as for the other modules; the prompt
@@ -45,12 +48,14 @@ class VLMVerifier:
         max_tokens: int = 2048,
         grammar: str | None = None,
         on_call: OnCall | None = None,
+        scene_text: SceneText | None = None,
     ) -> None:
         if history < 0:
             raise ValueError(f"history must be >= 0, got {history}")
         self.objects = tuple(objects)
         self.tools = tools
         self.history = history
+        self.scene_text = scene_text
         self.conversation = Conversation(model, self.module, max_reasks, temperature, max_tokens, grammar, on_call)
 
     @property
@@ -58,7 +63,8 @@ class VLMVerifier:
         return self.conversation.last_calls
 
     def prompt(self, context: VerifierContext) -> str:
-        """The text of the verifier's turn for `context`: the paper's prompt, then the plan."""
+        """The text of the verifier's turn for `context`: the paper's prompt, the scene as text (with
+        `scene_text`), then the plan."""
         transitions = list(context.transitions)[-self.history :] if self.history else []
         text = render(
             "verifier",
@@ -71,11 +77,13 @@ class VLMVerifier:
             desired_scene_graph=graph_block(context.proposal.desired),
             action_sequence=skills_block(context.proposal.skills),
         )
+        if self.scene_text is not None:
+            text = f"{text.rstrip()}\n---\n{self.scene_text.scene(context.observation)}"
         return f"{text.rstrip()}\n---\n{plan}"
 
     def verify(self, context: VerifierContext) -> Verdict:
         """The `Verdict` on `context.proposal`; raises `ModuleFailed` when no reply could be used."""
-        images = view_images(context.observation)
+        images = () if self.scene_text is not None else view_images(context.observation)
         return self.conversation.ask(with_images_note(self.prompt(context), images), images, _parse)
 
 

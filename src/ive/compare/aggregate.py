@@ -170,10 +170,11 @@ def load_run_metrics(runs: Iterable[tuple[str, int, Path]]) -> dict[Path, dict[s
 def summarize_metrics(
     runs: Sequence[tuple[str, int, Path]], metrics: Mapping[Path, Mapping[str, Any]], methods: Sequence[str]
 ) -> list[MethodSummary]:
-    """`summarize_runs` from metrics already read (`load_run_metrics`): runs missing from `metrics` are unfinished."""
+    """`summarize_runs` from metrics already read (`load_run_metrics`): runs missing from `metrics` are unfinished,
+    and so are runs that stopped at a limit of their model calls (``stopped``): neither is aggregated."""
     by_method: dict[str, list[tuple[int, Mapping[str, Any]]]] = {m: [] for m in methods}
     for method, seed, run_dir in runs:
-        if Path(run_dir) in metrics:
+        if Path(run_dir) in metrics and not metrics[Path(run_dir)].get("stopped"):
             by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)]))
     summaries = []
     for method, records in by_method.items():

@@ -15,6 +15,7 @@ from typing import Any
 from .jobs import (
     FAILED,
     RUNNING,
+    STOPPED,
     CompareError,
     Job,
     JobResult,
@@ -46,10 +47,12 @@ class Tracker:
         self.total = total  # every job's interaction budget
         self.started: set[tuple[str, int]] = set()
         self.results: dict[tuple[str, int], JobResult] = {}
+        self.steps: dict[tuple[str, int], int] = {}  # interactions done, as the jobs last reported
 
     def update(self, update: JobUpdate) -> None:
         if update.status == RUNNING:
             self.started.add((update.method, update.seed))
+            self.steps[(update.method, update.seed)] = update.step
         if self.on_update is not None:
             self.on_update(update)
 
@@ -57,7 +60,8 @@ class Tracker:
         receive_archive(result)
         result = replace(result, archive=None)
         self.results[(result.method, result.seed)] = result
-        done = self.total if result.status != FAILED else 0
+        key = (result.method, result.seed)
+        done = 0 if result.status == FAILED else self.steps.get(key, 0) if result.status == STOPPED else self.total
         self.update(JobUpdate(result.method, result.seed, result.status, done, self.total, result.error))
         self.write(list(self.results.values()))
 

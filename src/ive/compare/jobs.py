@@ -37,6 +37,8 @@ RL_METHODS = ("sac-rnd", "sac-re3")
 
 SKIPPED, RAN, RESUMED, FAILED, RUNNING, PENDING = "skipped", "ran", "resumed", "failed", "running", "pending"
 """Job statuses: finished before this call, run now, continued now, failed; and the two in-between ones."""
+STOPPED = "stopped"
+"""The status of a job whose run stopped at a limit (`LIMIT_OPTIONS`): not finished, resumed by the next call."""
 
 GIVEN = "given"
 """The status of a finished run a comparison is given by its directory (`given_run`), not run by it."""
@@ -64,11 +66,12 @@ def method_agent(method: str) -> AgentConfig:
 
 
 def parse_methods(text: str) -> list[str]:
-    """`--methods` as a list: comma-separated names, where a `,mmproj=` inside a llama.cpp spec is no separator."""
+    """`--methods` as a list: comma-separated names, where a comma before ``NAME=`` is no separator (a llama.cpp
+    spec's ``,mmproj=``, a method's next module: ``ive@explorer=gpt-4o,verifier=symbolic``)."""
     methods: list[str] = []
     for piece in text.split(","):
         piece = piece.strip()
-        if piece.startswith("mmproj=") and methods:
+        if re.match(r"[A-Za-z_]+\s*=", piece) and methods:
             methods[-1] += "," + piece
         elif piece:
             methods.append(piece)
@@ -193,8 +196,9 @@ def run_state(out: Path, config: ExploreConfig) -> str:
         except ConfigError as error:
             raise CompareError(f"{out} holds an unreadable run: {error}") from None
         mine, theirs = _flat(config.to_dict()), _flat(existing.to_dict())
-        mine.pop("save_frames")
-        theirs.pop("save_frames", None)
+        for key in ("save_frames", *(f"agent.{name}" for name in type(config.agent).limit_fields)):
+            mine.pop(key, None)  # frames and limits decide what is kept and where a run stops, not what it does
+            theirs.pop(key, None)
         if mine != theirs:
             changed = ", ".join(f"{k}={theirs.get(k)!r}" for k in mine if mine[k] != theirs.get(k))
             raise CompareError(
@@ -242,15 +246,18 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
                 if report is not None:
                     report(JobUpdate(job.method, job.seed, RUNNING, progress.step, total))
 
-            if state == "partial":
-                resume(out, on_progress)
+            if state == "partial":  # under this comparison's limits, which may be higher than the run's
+                limits = {name: getattr(config.agent, name) for name in type(config.agent).limit_fields}
+                result = resume(out, on_progress, limits=limits)
                 status = RESUMED
             else:
                 if report is not None:  # before the world is built, so the driver knows the job has started
                     report(JobUpdate(job.method, job.seed, RUNNING, 0, total))
-                explore(config, out, on_progress)
+                result = explore(config, out, on_progress)
                 status = RAN
-        if job.evaluate is not None:
+            if result.stopped:
+                status, error = STOPPED, result.stopped
+        if job.evaluate is not None and status != STOPPED:
             evaluate_once(out, job.evaluate)
     except Exception as exc:
         error = describe_error(exc)
@@ -354,6 +361,12 @@ def partial_archive(out: Path) -> bytes | None:
 
 _AGENT_OPTIONS = ("tau", "max_skills", "history", "lookahead", "max_replans", "tools")
 """Shared options that only some agents have (the loop's); the others run without them."""
+LIMIT_OPTIONS = ("max_calls", "max_cost")
+"""Shared limits of each run's model calls (`ive.methods.LoopAgent`): given to the methods whose agent calls a
+model, per run (not for the comparison as a whole); a run that reaches one stops, and a later call of `compare`
+resumes it under the limits it is given then."""
+MODEL_OPTIONS = (*LIMIT_OPTIONS, "scene_as_text", "image_size")
+"""Shared options given only to the methods whose agent calls a model: the limits, and what a model is shown."""
 
 
 def plan_jobs(
@@ -404,7 +417,9 @@ def plan_jobs(
     shared = dict(options or {})
     jobs = []
     for method in methods:
-        knobs = {k: v for k, v in shared.items() if k not in _AGENT_OPTIONS or hasattr(agents[method], k)}
+        agent = agents[method]
+        knobs = {k: v for k, v in shared.items() if k not in _AGENT_OPTIONS or hasattr(agent, k)}
+        knobs = {k: v for k, v in knobs.items() if k not in MODEL_OPTIONS or (v is not None and agent.models)}
         if rl_pretrain_steps and hasattr(agents[method], "pretrain_steps"):
             knobs["pretrain_steps"] = rl_pretrain_steps
         for seed in seed_list:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .aggregate import COSTS, METRICS, ORACLE_METRICS, MethodSummary, Stat, headroom_taken, oracles_of, references_of
-from .jobs import FAILED, JobResult
+from .jobs import FAILED, STOPPED, JobResult
 
 
 def format_stat(stat: Stat, digits: int = 2) -> str:
@@ -153,6 +153,10 @@ def markdown_table(
         for job in failed:
             first = (job["error"] or "no error recorded").splitlines()[0]
             lines.append(f"- {job['method']} seed {job['seed']}: {first}")
+    stopped = [j for j in (_job_record(j) for j in jobs) if j["status"] == STOPPED]
+    if stopped:
+        lines += ["", "## Stopped at a limit (not in the table; rerun with a higher limit to finish them)", ""]
+        lines += [f"- {job['method']} seed {job['seed']}: {job['error']}" for job in stopped]
     return "\n".join(lines) + "\n"
 
 

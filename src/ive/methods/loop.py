@@ -1,9 +1,10 @@
 """The imagine-verify-execute loop as a method: its config (`LoopAgent`), how it is built, and its session.
 
-`LoopAgent` holds every knob of the loop and its ablations (which explorer, which model, the tools,
-N, h, tau, replans, memory, verifier); the random tool selector and the rule-based explorer are
-explorers of the same loop. `build_loop` wires the modules a config names over a world; `LoopSession`
-runs it, records every interaction and rebuilds the agent's knowledge on resume.
+`LoopAgent` holds every knob of the loop and its ablations (each module's implementation, offline or a
+model backend of its own, the tools, N, h, tau, replans, memory, verifier, limits on the model calls);
+the random tool selector and the rule-based explorer are explorers of the same loop. `build_loop` wires
+the modules a config names over a world (one backend per spec, shared by the modules that name it);
+`LoopSession` runs it, records every interaction and rebuilds the agent's knowledge on resume.
 
 Resuming continues exactly as the uninterrupted run would have. The agent is fed every recorded
 interaction again, in the order it first learnt them (memory, effect model, recent history); the world
@@ -16,7 +17,10 @@ tools' random generator as it was; the explorer, the tools and the fallback are 
 
 A run stops (`RunError`) when a module produced nothing usable in `LoopAgent.max_failed_cycles`
 cycles in a row (a model that never answers usably must not look like a run that explored), and
-when a replay diverges from its recording, before the fallback's interaction is written.
+when a replay diverges from its recording, before the fallback's interaction is written. It stops
+cleanly, as asked, after the interaction in which its model calls reach `LoopAgent.max_calls` or their
+cost `max_cost` (the store's meta ``stopped`` says which); a resume with a higher limit goes on from there
+as the uninterrupted run would have, the rest of a plan cut short included.
 """
 
 from __future__ import annotations
@@ -38,26 +42,44 @@ from ive.agent.symbolic import (
     SymbolicVerifier,
     ToolFeasibility,
 )
-from ive.agent.types import Explorer, ModelCall, ModuleFailed, RecordsCalls
-from ive.models.accounting import ModelCallRecord
+from ive.agent.types import Explorer, ModelCall, ModuleFailed, RecordsCalls, Transition, Verdict, VerifierContext
+from ive.models.accounting import CallTotals, ModelCallRecord
 from ive.models.base import ChatModel
 from ive.perception import DETAILED_RELATIONS as AGENT_RELATIONS
+from ive.perception.relations import projected_edges
 from ive.runs.config import AgentConfig, ConfigError, check_count, check_number, register_agent_config
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
 from ive.runs.store import CallRecord, CycleRecord, StepRecord
 from ive.scene.graph import RelationVocabulary, SceneGraph, SceneGraphError, parse_recorded
 from ive.scene.memory import Memory
 from ive.tools import PAPER_TOOLS, ActionTools, Skill, SkillOutcome, ToolBox, known_tools, tool_box
-from ive.world import GroundTruth, Workspace
+from ive.world import GroundTruth, ModelViewRobot, Workspace, check_image_size
 
 from .registry import RunContext
 from .run import RunError
 
 logger = logging.getLogger(__name__)
 
-EXPLORERS = ("auto", "symbolic", "vlm", "rule", "random")
-"""`auto` is `vlm` when a model is configured and `symbolic` otherwise; `rule` is the rule-based
-ablation; `random` the random tool selector (one uniform skill per cycle, nothing verified)."""
+OFFLINE: dict[str, tuple[str, ...]] = {
+    "describer": ("perception",),
+    "explorer": ("symbolic", "rule", "random"),
+    "verifier": ("symbolic",),
+}
+"""Each module's offline implementations, by name (the first is its default); any other value of the module's
+field is a model backend spec (`ive.models.parse_spec`). ``perception`` describes Stacked On / Near in the top
+RGB-D view (the agent's detailed relations when the explorer is offline too); the explorer ``symbolic``
+imagines with its learned effect model, ``rule`` is the rule-based ablation, ``random`` the random tool
+selector (one uniform skill per cycle, nothing verified, no model anywhere); the verifier ``symbolic``
+checks plans with physical rules, failure rates and a dry run of the tools' planner."""
+DEFAULT_MODULES = {module: names[0] for module, names in OFFLINE.items()}
+EXPLORERS = OFFLINE["explorer"]
+GIVEN = "given:"
+"""How a config names a chat model object passed to `explore(models=...)` for a module: ``given:NAME``. Such
+a run resumes only with the same objects passed again."""
+ALIASES = {"explorer": ("auto", "vlm"), "verifier": ("none",)}
+"""Values `LoopAgent.replace` (so `config_for` and the CLI) also takes: explorer ``auto`` (the ``model``'s if
+one is given, else symbolic), ``vlm`` (the ``model``'s; an error without one), verifier ``none`` (no verifier:
+``use_verifier=False``)."""
 
 VLM_REPLANS = 2
 SYMBOLIC_REPLANS = 10
@@ -69,6 +91,7 @@ MODEL_TIMEOUT_S = 60.0
 MODEL_RETRIES = 2
 """`LoopAgent.model_timeout` and `model_retries`' defaults: a server that hangs costs at most
 ``60 s x (1 + 2)`` per request."""
+MAX_CALLS_LIMIT = 1_000_000_000
 MODEL_CACHE_FILE = "model_cache.sqlite"
 REPLAY_MISS = "model error: replay miss"
 """How a call's error starts when a replay had no recording for its request."""
@@ -84,8 +107,12 @@ class LoopAgent(AgentConfig):
     """The IVE loop's knobs (defaults are `ive explore`'s).
 
     Attributes:
-        explorer: see `EXPLORERS`.
-        model: model backend spec (see `ive.models.from_spec`), or None to run offline.
+        describer, explorer, verifier: each module's implementation: an offline one by name (`OFFLINE`:
+            describer ``perception``; explorer ``symbolic``, ``rule`` or ``random``; verifier ``symbolic``)
+            or a model backend spec (``gpt-4o``, ``ollama:qwen2.5vl``, ``replay:DIR``; `ive.models.from_spec`)
+            for the paper's VLM module. Modules on the same spec share one backend and one recording.
+            ``replace(model=SPEC)`` (`config_for`'s ``model=``, ``--model``) gives SPEC to every module left
+            at its default; ``replace`` also takes the `ALIASES`.
         tools: the action tools the agent may use, by name (`ive.tools.known_tools`).
         max_skills: N, the most skills per proposal.
         lookahead: skills the offline symbolic explorer imagines ahead (at most N); 1 replans after
@@ -97,18 +124,32 @@ class LoopAgent(AgentConfig):
             costs milliseconds, and the symbolic explorer learns which skills the tools refuse only
             from the Verifier's NO).
         use_memory: False for the w/o-memory ablation.
-        use_verifier: False for the w/o-verifier ablation.
+        use_verifier: False for the w/o-verifier ablation (a verifier spec is then left unused).
         max_failed_cycles: K: the run stops with an error naming the module, the backend and the last
             error after K cycles in a row in which a module produced nothing usable (every call of it
             failed or was unusable), instead of exploring on the fallback alone.
         model_timeout: seconds one model request may take (servers only; `--timeout`).
         model_retries: further attempts after a transient failure of a request (servers only; `--retries`).
+        max_calls: stop the run, resumably, after the interaction in which its model calls (every request
+            sent, failed ones and replayed ones too) reach this many; None: no limit (`--max-calls`).
+        max_cost: stop it likewise once what its live calls cost at list price (`ive.models.accounting`)
+            reaches this many US dollars; None: no limit (`--max-cost`). Backends without a price cost $0.
+        scene_as_text: a text-only model: no module is sent images; each gets the scene as text instead
+            (`ive.agent.scene_text`): a model describer the views' measured geometry (no relations), a model
+            explorer and verifier the objects' places, the occupied grid cells and the perceived scene graph
+            (`--scene-as-text`).
+        image_size: (height, width) of the camera views (and the grid overlay) a model is shown, rendered by
+            the world at that size (upsampled from its own where it cannot render; perception and the tools
+            keep the world's own views); None: the world's own size (`--image-size`).
     """
 
     kind: ClassVar[str] = "loop"
+    module_fields: ClassVar[tuple[str, ...]] = MODULES
+    limit_fields: ClassVar[tuple[str, ...]] = ("max_calls", "max_cost")
 
-    explorer: str = "auto"
-    model: str | None = None
+    describer: str = "perception"
+    explorer: str = "symbolic"
+    verifier: str = "symbolic"
     tools: tuple[str, ...] = PAPER_TOOLS
     max_skills: int = 3
     lookahead: int = 1
@@ -120,16 +161,21 @@ class LoopAgent(AgentConfig):
     max_failed_cycles: int = MAX_FAILED_CYCLES
     model_timeout: float = MODEL_TIMEOUT_S
     model_retries: int = MODEL_RETRIES
+    max_calls: int | None = None
+    max_cost: float | None = None
+    scene_as_text: bool = False
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
-        if self.explorer not in EXPLORERS:
-            raise ConfigError(f"explorer must be one of {', '.join(EXPLORERS)}; got {self.explorer!r}")
-        if self.explorer == "vlm" and self.model is None:
-            raise ConfigError("--explorer vlm needs a model: pass --model (e.g. gpt-4o, replay:DIR)")
-        if self.explorer == "random" and self.model is not None:
-            raise ConfigError("the random tool selector uses no model; drop --model")
-        if self.model is not None and (not isinstance(self.model, str) or not self.model.strip()):
-            raise ConfigError(f"model must be a backend spec, got {self.model!r}")
+        if self.explorer == "auto":  # an older config's word for the default
+            object.__setattr__(self, "explorer", DEFAULT_MODULES["explorer"])
+        if self.verifier == "none":
+            object.__setattr__(self, "verifier", DEFAULT_MODULES["verifier"])
+            object.__setattr__(self, "use_verifier", False)
+        for module in MODULES:
+            _check_module(module, getattr(self, module))
+        if self.explorer == "random" and (self.describer, self.verifier) != ("perception", "symbolic"):
+            raise ConfigError("the random tool selector uses no model; drop --model (and --describer, --verifier)")
         if not self.tools or not all(isinstance(t, str) for t in self.tools):
             raise ConfigError(f"tools must name at least one tool, got {self.tools!r}")
         for name in ("max_skills", "history", "lookahead"):
@@ -142,36 +188,236 @@ class LoopAgent(AgentConfig):
         if self.model_timeout > 3600:
             raise ConfigError(f"model_timeout must be at most 3600 s, got {self.model_timeout}")
         check_count("model_retries", self.model_retries, 0, 20)
+        if self.max_calls is not None:
+            check_count("max_calls", self.max_calls, 1, MAX_CALLS_LIMIT)
+        if self.max_cost is not None:
+            check_number("max_cost", self.max_cost, positive=True)
+        _check_model_views(self)
 
     def check(self, given: frozenset[str] = frozenset()) -> None:
         """What is checked before a run starts and not at construction: the tools exist (unless a tool
-        box is ``given``), the model spec reads (`ive.models.parse_spec`; unless ``models`` are given).
-        Whether its backend can be set up on this machine is `ive.methods.run.check_models`' business."""
+        box is ``given``), each model spec reads (`ive.models.parse_spec`) and a ``given:`` model is
+        passed again (unless ``models`` are given). Whether a backend can be set up on this machine is
+        `ive.methods.run.check_models`' business."""
         unknown = [t for t in self.tools if t not in known_tools()]
         if unknown and "tools" not in given:
             raise ConfigError(f"unknown tools {', '.join(unknown)}; known: {', '.join(known_tools())}")
-        if self.model is not None and "models" not in given:
-            from ive.models.specs import ModelSpecError, parse_spec
+        if (self.scene_as_text or self.image_size) and not self.backends and "models" not in given:
+            flag = "--scene-as-text" if self.scene_as_text else "--image-size"
+            raise ConfigError(f"{flag} sets what a model is shown, and no module of this run calls a model")
+        if "models" in given:
+            return
+        from ive.models.specs import ModelSpecError, parse_spec
 
+        for module, spec in self.backends.items():
+            if spec.startswith(GIVEN):
+                raise ConfigError(
+                    f"the {module} was a chat model passed to explore() ({spec.removeprefix(GIVEN)}), not a "
+                    f"backend spec: pass the same models= to resume it, or name a backend with --{module}"
+                )
             try:
-                parse_spec(self.model)
+                parse_spec(spec)
             except ModelSpecError as error:
                 raise ConfigError(str(error)) from None
 
+    def replace(self, **changes: Any) -> LoopAgent:
+        """A copy with `changes`, which may also hold ``model`` (a spec for every module left at its default,
+        applied before the modules `changes` name; None changes nothing) and the `ALIASES`."""
+        return super().replace(**_concrete(self, changes))  # type: ignore[return-value]
+
+    @classmethod
+    def upgrade(cls, record: dict[str, Any]) -> dict[str, Any]:
+        """An older loop config (one ``model`` for every VLM module, explorer ``auto``/``vlm``/``symbolic``/``rule``
+        beside it) in per-module fields: the model goes to each module it served then. A record that has
+        per-module fields and a ``model`` (edited by hand) gives it to the modules left at their defaults."""
+        if "model" not in record and record.get("explorer") not in ALIASES["explorer"]:
+            return record
+        record = dict(record)
+        if any(module in record for module in ("describer", "verifier")):
+            record = {k: v for k, v in record.items() if k not in MODULES or v != DEFAULT_MODULES[k]}
+        return _concrete(cls(), record)
+
+    @property
+    def modules(self) -> dict[str, str]:
+        """Each module's implementation: its offline name or model spec (``none`` for a verifier switched off)."""
+        modules = {module: getattr(self, module) for module in MODULES}
+        return {**modules, "verifier": "none"} if not self.use_verifier else modules
+
+    @property
+    def backends(self) -> dict[str, str]:
+        """The modules that call a model, and each one's spec (an unused verifier's left out)."""
+        return {m: v for m, v in self.modules.items() if v not in (*OFFLINE[m], "none")}
+
     @property
     def models(self) -> tuple[str, ...]:
-        return (self.model,) if self.model else ()
+        return tuple(dict.fromkeys(self.backends.values()))
+
+    @property
+    def model(self) -> str | None:
+        """The one spec every module that calls a model uses (``--model``'s), or None: none calls one, or several
+        backends are used."""
+        models = self.models
+        return models[0] if len(models) == 1 else None
 
     @property
     def model_label(self) -> str | None:
-        return self.model
+        """The backend (``gpt-4o``), or which module uses which (``describer=A,explorer=B``); None offline."""
+        if not self.backends:
+            return None
+        return self.model or ",".join(f"{m}={v}" for m, v in self.backends.items())
+
+    @property
+    def model_views_label(self) -> str:
+        """What the models are shown, for the banner: the scene as text, the image size, or nothing (the default)."""
+        if self.scene_as_text:
+            reads = ["the describer reads the views' measured geometry"] if "describer" in self.backends else []
+            others = [module for module in ("explorer", "verifier") if module in self.backends]
+            if others:
+                reads.append(f"the {' and '.join(others)} the objects' places, occupied grid cells and perceived graph")
+            return f"scene as text, no images ({'; '.join(reads)})" if reads else "scene as text, no images"
+        if self.image_size:
+            return f"model images {self.image_size[0]}x{self.image_size[1]} (perception keeps the world's own)"
+        return ""
 
     @property
     def resolved_explorer(self) -> str:
-        """The explorer actually used: `auto` resolved by whether a model is configured."""
-        if self.explorer == "auto":
-            return "vlm" if self.model else "symbolic"
-        return self.explorer
+        """The explorer's kind: ``vlm`` for a model, else its offline name."""
+        return "vlm" if "explorer" in self.backends else self.explorer
+
+    def with_models_given(self, models: ChatModel | Mapping[str, ChatModel]) -> LoopAgent:
+        """This agent with ``given:NAME`` for each module `models` serve (see `module_models`): what a config
+        records of chat model objects passed to `explore`."""
+        served = module_models(self, models)
+        return self.replace(**{module: GIVEN + _model_name(model) for module, model in served.items()})
+
+
+def _check_model_views(agent: LoopAgent) -> None:
+    """ConfigError for a bad `image_size`, a non-boolean `scene_as_text`, or both (a text-only model sees no image)."""
+    if not isinstance(agent.scene_as_text, bool):
+        raise ConfigError(f"scene_as_text must be true or false, got {agent.scene_as_text!r}")
+    if agent.image_size is None:
+        return
+    try:
+        object.__setattr__(agent, "image_size", check_image_size(agent.image_size))
+    except ValueError as error:
+        raise ConfigError(f"image_size: {error}") from None
+    if agent.scene_as_text:
+        raise ConfigError("--image-size sets the images a model is shown, and --scene-as-text shows it none: pick one")
+
+
+def _check_module(module: str, value: object) -> None:
+    """ConfigError unless `value` is one of the module's offline names or could be a model spec."""
+    choices = " or ".join(repr(name) for name in OFFLINE[module])
+    if not isinstance(value, str) or not value.strip():
+        raise ConfigError(f"the {module} must be {choices} or a model backend spec, got {value!r}")
+    if value in OFFLINE[module]:
+        return
+    if module == "explorer" and value == "vlm":
+        raise ConfigError("--explorer vlm needs a model: pass --model (e.g. gpt-4o, replay:DIR)")
+    others = [other for other, names in OFFLINE.items() if other != module and value in names]
+    if others or any(value in aliases for aliases in ALIASES.values()):
+        owners = " and the ".join(f"{other}'s" for other in others)
+        what = f"the {owners} offline implementation" if others else "no choice here"
+        raise ConfigError(
+            f"{value!r} is {what}: the {module} is {choices} (offline) or a model backend spec "
+            "(gpt-4o, ollama:MODEL, vllm:MODEL@URL, llamacpp:PATH, replay:DIR)"
+        )
+
+
+def _concrete(agent: LoopAgent, changes: Mapping[str, Any]) -> dict[str, Any]:
+    """`changes` in `LoopAgent`'s own fields: ``model`` given to each module at its default that `changes` do
+    not set, explorer ``auto`` (the default, then the model's) and ``vlm`` (the model's), verifier ``none``."""
+    changes = dict(changes)
+    model = changes.pop("model", None)
+    if model is not None and (not isinstance(model, str) or not model.strip()):
+        raise ConfigError(f"model must be a backend spec, got {model!r}")
+    auto = changes.get("explorer") == "auto"
+    if auto:
+        del changes["explorer"]
+    if changes.get("explorer") == "vlm":
+        spec = model or agent.model
+        if spec is None:
+            raise ConfigError("--explorer vlm needs a model: pass --model (e.g. gpt-4o, replay:DIR)")
+        changes["explorer"] = spec.strip()
+    if changes.get("verifier") == "none":
+        changes["verifier"] = DEFAULT_MODULES["verifier"]
+        changes["use_verifier"] = False
+    if model is not None:
+        for module in MODULES:  # a module `changes` set explicitly keeps its choice, an offline one too
+            at_default = getattr(agent, module) == DEFAULT_MODULES[module] or (module == "explorer" and auto)
+            if module not in changes and at_default:
+                changes[module] = model.strip()
+    if auto and "explorer" not in changes:
+        changes["explorer"] = DEFAULT_MODULES["explorer"]
+    return changes
+
+
+def module_models(agent: LoopAgent, models: ChatModel | Mapping[str, ChatModel]) -> dict[str, ChatModel]:
+    """The modules chat model objects serve: a mapping names them (``describer``, ``explorer``, ``verifier``);
+    one model serves every module whose config names a model, or, when it names none, every module left at its
+    default (as ``model=`` does)."""
+    if isinstance(models, Mapping):
+        unknown = sorted(set(models) - set(MODULES))
+        if unknown:
+            raise ConfigError(f"models are given per module (describer, explorer, verifier), not {unknown}")
+        return dict(models)
+    modules = list(agent.backends) or [m for m in MODULES if getattr(agent, m) == DEFAULT_MODULES[m]]
+    return {module: models for module in modules}
+
+
+def _model_name(model: ChatModel) -> str:
+    return str(getattr(model, "name", "") or type(model).__name__)
+
+
+def limit_reached(agent: LoopAgent, totals: CallTotals) -> tuple[str, str] | None:
+    """(the limit's flag, why) when the run's model calls so far (`totals`) reach a limit of `agent`, else None:
+    ``("max-cost", "max-cost reached: $0.51 of $0.50")``."""
+    if agent.max_calls is not None and totals.calls >= agent.max_calls:
+        return "max-calls", f"max-calls reached: {totals.calls} of {agent.max_calls} model calls"
+    if agent.max_cost is not None and totals.cost_usd >= agent.max_cost:
+        return "max-cost", f"max-cost reached: {usd(totals.cost_usd)} of {usd(agent.max_cost)}"
+    return None
+
+
+def usd(value: float) -> str:
+    """Dollars as a person reads them: ``$0.51``, ``$0.0035`` below ten cents."""
+    return f"${value:,.2f}" if value >= 0.1 else f"${value:.4f}"
+
+
+def unenforced_limits(agent: AgentConfig) -> list[str]:
+    """What `agent`'s limits cannot stop, in words (warnings, not errors): ``max_cost`` over backends without
+    a price (local servers, llama.cpp, replays) or with no model at all, ``max_calls`` with no model."""
+    if not isinstance(agent, LoopAgent):
+        return []
+    notes = []
+    if not agent.backends and (agent.max_cost is not None or agent.max_calls is not None):
+        notes.append("no module calls a model, so --max-cost and --max-calls have nothing to limit")
+        return notes
+    if agent.max_cost is not None:
+        from ive.models.accounting import price_of
+        from ive.models.specs import ModelSpecError, has_price
+
+        def priced(spec: str) -> bool:
+            if spec.startswith(GIVEN):
+                return price_of(spec.removeprefix(GIVEN)) is not None
+            try:
+                return has_price(spec)
+            except ModelSpecError:
+                return False
+
+        free = {m: spec for m, spec in agent.backends.items() if not priced(spec)}
+        if len(free) == len(agent.backends):
+            notes.append(
+                f"--max-cost {usd(agent.max_cost)} cannot be enforced: no backend here has a price "
+                f"({', '.join(sorted(set(free.values())))} cost $0 as ive counts); --max-calls can bound the run"
+            )
+        elif free:
+            notes.append(
+                "--max-cost counts only the priced backends: "
+                + ", ".join(f"the {m}'s {spec}" for m, spec in free.items())
+                + " cost $0 as ive counts"
+            )
+    return notes
 
 
 # --- building the agent -----------------------------------------------------------------------
@@ -189,25 +435,29 @@ def build_loop(
 ) -> ExplorationLoop:
     """The loop `agent` describes, over `world`: which describer, explorer and verifier, and their knobs.
 
-    `tools` replaces the tool box the config names; `models` the backend it names (one chat model for
-    every module, or one per module by name: ``describer``, ``explorer``, ``verifier``); `explorer`
-    builds an Explorer of your own (``explorer(objects, tool_box, seed)``) in place of the config's.
+    `tools` replaces the tool box the config names; `models` the backends it names (one chat model, or one
+    per module by name: ``describer``, ``explorer``, ``verifier``; see `module_models`), the other modules'
+    specs are opened here (`open_models`, recording into `out`); `explorer` builds an Explorer of your own
+    (``explorer(objects, tool_box, seed)``) in place of the config's.
+
+    Graphs are in the paper's vocabulary (Stacked On, Near) wherever a model reads them: the perception
+    describer writes the agent's detailed relations only for an offline explorer, and a model verifier over
+    one sees those graphs read back in the paper's vocabulary (`PaperGraphs`).
     """
     objects = world.objects
     box = tools if tools is not None else tool_box(agent.tools, world.workspace)
     actions = ActionTools(world, world.workspace, seed=seed, tools=box)
-    describer = PerceptionDescriber(objects, world.workspace)
     if agent.explorer == "random":
+        describer = PerceptionDescriber(objects, world.workspace)
         selector = RandomExplorer(objects, box, seed=seed)
         loop_config = LoopConfig(max_skills=1, history=agent.history, use_memory=False, use_verifier=False)
         return ExplorationLoop(world, describer, selector, None, actions, memory, loop_config, None, seed=seed)
-    chosen = _models_of(agent, models, out)
-    name = agent.explorer if agent.explorer != "auto" else ("vlm" if "explorer" in chosen else "symbolic")
-    if name == "vlm" and "explorer" not in chosen:
-        raise ConfigError("the VLM explorer needs a model: pass --model (e.g. gpt-4o, replay:DIR)")
+    served = module_models(agent, models) if models is not None else {}
+    chosen = {**open_models(agent, out, skip=served), **served}
+    vlm_explorer = "explorer" in chosen and explorer is None
     replans = agent.max_replans
     if replans is None:
-        replans = VLM_REPLANS if name == "vlm" else SYMBOLIC_REPLANS
+        replans = VLM_REPLANS if vlm_explorer else SYMBOLIC_REPLANS
     loop_config = LoopConfig(
         max_skills=agent.max_skills,
         history=agent.history,
@@ -217,17 +467,17 @@ def build_loop(
         use_verifier=agent.use_verifier,
     )
     effects = SkillEffectModel(box)
-    detailed = name != "vlm"  # the offline reasoner reads the agent's finer relations; a VLM is prompted with its own
-    describer, verifier, vlm_explorer = _vlm_modules(agent, chosen, objects, box, world.workspace, detailed)
+    detailed = not vlm_explorer  # the offline reasoner reads the agent's finer relations; a VLM the paper's
+    describer, verifier, model_explorer = _vlm_modules(agent, chosen, objects, box, world.workspace, detailed)
     feasible = ToolFeasibility(actions.plan, world.workspace)
     if verifier is None:
         verifier = SymbolicVerifier(effects, workspace=world.workspace, feasible=feasible)
     if explorer is not None:
         chosen_explorer = explorer(objects, box, seed)
-    elif name == "rule":
+    elif model_explorer is not None:
+        chosen_explorer = model_explorer
+    elif agent.explorer == "rule":
         chosen_explorer = RuleExplorer(objects, seed=seed, tools=box)
-    elif name == "vlm":
-        chosen_explorer = vlm_explorer
     else:
         chosen_explorer = SymbolicExplorer(
             objects,
@@ -237,27 +487,28 @@ def build_loop(
             max_skills=agent.max_skills,
             lookahead=agent.lookahead,
             seed=seed,
-            workspace=world.workspace,
-            feasible=feasible,
+            workspace=world.workspace,  # feasibility is the verifier's: the ablation without one measures it
         )
-    return ExplorationLoop(world, describer, chosen_explorer, verifier, actions, memory, loop_config, effects, seed)
+    robot = ModelViewRobot(world, agent.image_size) if agent.image_size and chosen else world
+    return ExplorationLoop(robot, describer, chosen_explorer, verifier, actions, memory, loop_config, effects, seed)
 
 
-def _models_of(
-    agent: LoopAgent, models: ChatModel | Mapping[str, ChatModel] | None, out: Path | None
-) -> dict[str, ChatModel]:
-    """The chat model of each VLM module: the ones passed in, else the config's backend (recorded)."""
-    if models is not None:
-        if isinstance(models, Mapping):
-            unknown = sorted(set(models) - {"describer", "explorer", "verifier"})
-            if unknown:
-                raise ConfigError(f"models are given per module (describer, explorer, verifier), not {unknown}")
-            return dict(models)
-        return {"describer": models, "explorer": models, "verifier": models}
-    if agent.model is None:
-        return {}
-    model = open_model(agent.model, out, timeout=agent.model_timeout, retries=agent.model_retries)
-    return {"describer": model, "explorer": model, "verifier": model}
+def open_models(agent: LoopAgent, out: Path | None, skip: Iterable[str] = ()) -> dict[str, ChatModel]:
+    """The backend of each module that calls a model (but those in `skip`): one object per spec, shared by the
+    modules that name it, each live one recording into ``out/model_cache.sqlite`` (`open_model`)."""
+    opened: dict[str, ChatModel] = {}
+    chosen = {}
+    for module, spec in agent.backends.items():
+        if module in skip:
+            continue
+        if spec.startswith(GIVEN):
+            raise ConfigError(
+                f"the {module} was a chat model passed to explore() ({spec.removeprefix(GIVEN)}): pass models= again"
+            )
+        if spec not in opened:
+            opened[spec] = open_model(spec, out, timeout=agent.model_timeout, retries=agent.model_retries)
+        chosen[module] = opened[spec]
+    return chosen
 
 
 def _vlm_modules(
@@ -270,26 +521,66 @@ def _vlm_modules(
         return describer, None, None
     from ive.agent import VLMDescriber, VLMExplorer, VLMVerifier
     from ive.agent.grammar import describer_grammar, explorer_grammar, verifier_grammar
+    from ive.agent.scene_text import SceneText
     from ive.models import accepts_grammar
     from ive.sim import grid_overlay
 
+    text = SceneText(objects, workspace) if agent.scene_as_text else None  # a text-only model: no images
     if "describer" in models:
         grammar = describer_grammar(objects) if accepts_grammar(models["describer"]) else None
-        describer = VLMDescriber(models["describer"], objects, grammar=grammar)
+        describer = VLMDescriber(models["describer"], objects, grammar=grammar, scene_text=text)
     verifier = None
-    if "verifier" in models:
+    if "verifier" in models and agent.use_verifier:
         grammar = verifier_grammar() if accepts_grammar(models["verifier"]) else None
-        verifier = VLMVerifier(models["verifier"], objects, box, history=agent.history, grammar=grammar)
+        verifier = VLMVerifier(
+            models["verifier"], objects, box, history=agent.history, grammar=grammar, scene_text=text
+        )
+        if detailed:
+            verifier = PaperGraphs(verifier)
     explorer = None
     if "explorer" in models:
         model = models["explorer"]
         grammar = explorer_grammar(objects, tools=box, max_skills=agent.max_skills) if accepts_grammar(model) else None
 
-        def grid(observation):
-            return grid_overlay(observation.top, workspace)
+        def grid(observation):  # over the top view as the model is shown it (`image_size`), lines scaled to it
+            return grid_overlay(observation.model_view("top"), workspace)
 
-        explorer = VLMExplorer(model, objects, box, agent.max_skills, grid_renderer=grid, grammar=grammar)
+        explorer = VLMExplorer(
+            model, objects, box, agent.max_skills, grid_renderer=grid, grammar=grammar, scene_text=text
+        )
     return describer, verifier, explorer
+
+
+class PaperGraphs:
+    """A model Verifier shown the paper's graphs (Stacked On, Near) in a loop whose graphs are the agent's
+    detailed ones (an offline explorer's, described by perception): each graph of its context (current,
+    desired, every transition's) is read at the ``touching`` resolution (`ive.perception.relations.project`),
+    which is exactly what the plain perception describer writes. Its calls are the wrapped verifier's."""
+
+    def __init__(self, verifier: Any) -> None:
+        self.verifier = verifier
+        self.module = getattr(verifier, "module", "verifier")
+
+    @property
+    def last_calls(self) -> tuple[ModelCall, ...]:
+        return self.verifier.last_calls
+
+    def verify(self, context: VerifierContext) -> Verdict:
+        proposal = replace(context.proposal, desired=paper_graph(context.proposal.desired))
+        transitions = tuple(
+            replace(t, before=paper_graph(t.before), after=paper_graph(t.after)) if isinstance(t, Transition) else t
+            for t in context.transitions
+        )
+        return self.verifier.verify(replace(context, current=paper_graph(context.current), proposal=proposal,
+                                            transitions=transitions))  # fmt: skip
+
+
+def paper_graph(graph: SceneGraph | None) -> SceneGraph | None:
+    """`graph` in the paper's vocabulary: a detailed graph read at the ``touching`` resolution (Stacked On, and
+    Near for touching pairs), any other graph as it is."""
+    if graph is None or graph.relations is not AGENT_RELATIONS:
+        return graph
+    return SceneGraph(graph.nodes, projected_edges(graph, "touching"))
 
 
 def open_model(spec: str, out: Path | None, *, timeout: float | None = None, retries: int | None = None) -> ChatModel:
@@ -321,6 +612,15 @@ class _Unfinished:
     tools_rng: dict[str, Any]
 
 
+class _LimitReached(Exception):
+    """A limit of the run (`LoopAgent.max_calls`, `max_cost`) is reached: the run stops, cleanly, after the
+    interaction recorded last. `limit` is its flag (``max-cost``), the message says by how much."""
+
+    def __init__(self, limit: str, message: str) -> None:
+        super().__init__(message)
+        self.limit = limit
+
+
 class _Diverged(Exception):
     """A replay asked for a request its recording lacks; raised before the interaction is recorded.
 
@@ -349,19 +649,21 @@ class LoopSession:
         self.world = context.world
         self.recorder = context.recorder
         self.memory = Memory(relations=AGENT_RELATIONS)  # every vocabulary a describer of the loop writes
-        models = context.models
-        self._opened: ChatModel | None = None
-        if models is None and self.agent.model is not None:
-            agent = self.agent
-            self._opened = open_model(
-                agent.model, context.out, timeout=agent.model_timeout, retries=agent.model_retries
-            )
-            models = self._opened
-        self.backend = self.agent.model or _models_label(models)
-        """How the stop message names the model backend (the config's spec, or the names of models passed in)."""
+        served = module_models(self.agent, context.models) if context.models is not None else {}
+        opened = open_models(self.agent, context.out, skip=served)
+        self._opened: dict[int, tuple[ChatModel, set[str]]] = {}
+        """The backends this session opened (it closes them): by object, with the modules each one serves."""
+        for module, model in opened.items():
+            self._opened.setdefault(id(model), (model, set()))[1].add(module)
+        self.backends = {m: self.agent.backends.get(m) or _model_name(model) for m, model in served.items()}
+        """How the stop message names each module's backend: its spec, or the name of a model passed in."""
+        self.backends.update({m: self.agent.backends[m] for m in opened})
         self.loop = build_loop(
-            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools, models, explorer
-        )
+            self.agent, self.world, self.memory, self.config.seed, context.out, context.tools,
+            {**opened, **served}, explorer,
+        )  # fmt: skip
+        for note in unenforced_limits(self.agent):  # the CLI prints them before the run starts
+            logger.info(note)
         self.exact_resume = True
         """False once a resume could not continue exactly (a world that saves no state, an old store)."""
         self._unfinished: _Unfinished | None = None
@@ -373,9 +675,10 @@ class LoopSession:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        close = getattr(self._opened, "close", None)
-        if callable(close):
-            close()
+        for model, _ in self._opened.values():
+            close = getattr(model, "close", None)
+            if callable(close):
+                close()
 
     # --- resuming ----------------------------------------------------------------------------
 
@@ -402,7 +705,7 @@ class LoopSession:
             self._inexact(done, "from the recorded poses: no exact state of the world was saved")
         if last.agent_graph:  # the graph the agent carried into its next cycle, and the view of the world now
             self.loop._current = self._graph(last.agent_graph)
-            self.loop._observation = self.world.observe()
+            self.loop._observation = self.loop.robot.observe()  # with the views a model is shown (image_size)
         else:
             self.loop.forget_scene()
         self._unfinished = self._unfinished_cycle(cycles, steps, snapshot.agent if snapshot is not None else None)
@@ -497,18 +800,28 @@ class LoopSession:
 
     def _cut_model_cache(self) -> None:
         """Cut the run's own model cache back to the answered calls its store holds
-        (`CachedChatModel.resume_after`): a replay of the resumed run then finds what the run used."""
+        (`CachedChatModel.resume_after`): a replay of the resumed run then finds what the run used. Caches on
+        one file (several backends record into the run's one) count the answered calls of the modules they
+        serve together."""
         from ive.models.cache import CachedChatModel
 
-        cache = self._opened
-        if not isinstance(cache, CachedChatModel):
+        by_path: dict[Path, list[tuple[CachedChatModel, set[str]]]] = {}
+        for cache, modules in self._opened.values():
+            if not isinstance(cache, CachedChatModel):
+                continue
+            if cache.mode == "record" and cache.path != self.context.out / MODEL_CACHE_FILE:
+                continue
+            by_path.setdefault(cache.path, []).append((cache, modules))
+        if not by_path:
             return
-        if cache.mode == "record" and cache.path != self.context.out / MODEL_CACHE_FILE:
-            return
-        answered = sum(1 for call in self.store.model_calls() if call.model)
-        dropped = cache.resume_after(answered)
-        if cache.mode == "record" and dropped:
-            logger.info("dropped %d model calls recorded after the last stored interaction", dropped)
+        calls = [call for call in self.store.model_calls() if call.model]
+        for caches in by_path.values():
+            served = set().union(*(modules for _, modules in caches))
+            answered = sum(1 for call in calls if call.module in served)
+            for cache, _ in caches:
+                dropped = cache.resume_after(answered)
+                if cache.mode == "record" and dropped:
+                    logger.info("dropped %d model calls recorded after the last stored interaction", dropped)
 
     def _count_cycles(self, cycles: Sequence[CycleRecord], skip: Sequence[int]) -> None:
         """The counters `run` stops on, as the uninterrupted run had them after the cycles in the store
@@ -525,6 +838,26 @@ class LoopSession:
     # --- running -------------------------------------------------------------------------------
 
     def run(self, on_progress: OnProgress | None = None) -> None:
+        """Explore until the budget is spent, or a limit (`LoopAgent.max_calls`, `max_cost`) is reached: then the
+        store's meta ``stopped`` says which and why, and the run can be resumed with a higher one."""
+        self.store.set_meta("stopped", None)
+        try:
+            self._run(on_progress)
+        except _LimitReached as reached:
+            totals = self.recorder.calls
+            self.store.set_meta(
+                "stopped",
+                {
+                    "limit": reached.limit,
+                    "message": str(reached),
+                    "step": self.recorder.steps_done,
+                    "model_calls": totals.calls,
+                    "cost_usd": totals.cost_usd if totals.priced_calls else None,
+                },
+            )
+            logger.info("%s stopped after %d interactions: %s", self.context.out, self.recorder.steps_done, reached)
+
+    def _run(self, on_progress: OnProgress | None) -> None:
         config = self.config
         if on_progress:
             on_progress(self.recorder.progress())
@@ -533,6 +866,7 @@ class LoopSession:
             self._finish_cycle(unfinished, on_progress)
         step = self.recorder.steps_done
         while step < config.steps:
+            self._check_limits()
             if step % config.episode_length == 0:
                 self._begin_episode(step)
             budget = min(config.episode_length - step % config.episode_length, config.steps - step)
@@ -545,13 +879,24 @@ class LoopSession:
                 )
             step = self.recorder.steps_done
 
+    def _check_limits(self) -> None:
+        """`_LimitReached` once the run's model calls (all the store holds) reach a limit of its agent."""
+        if self.recorder.steps_done >= self.config.steps:
+            return  # the run is complete: nothing to stop
+        reached = limit_reached(self.agent, self.recorder.calls)
+        if reached is not None:
+            raise _LimitReached(*reached)
+
     def _cycle(self, step: int, budget: int, on_progress: OnProgress | None) -> CyclePlan:
-        """Plan once and execute up to `budget` skills, recording each interaction as it happens."""
+        """Plan once and execute up to `budget` skills, recording each interaction as it happens; a limit
+        reached by an interaction stops the cycle after it (the rest of its plan is what a resume executes)."""
         store = self.store
         cycle = store.next_cycle()
         before = dict(self.loop.timings.seconds)
         recorded = False  # whether an interaction (and so the cycle with it) is in the store
         made: list[tuple[str, str]] = []  # (module, error) of every call of the cycle
+        done: list[Interaction] = []
+        latest: list[CyclePlan] = []
 
         def on_interaction(interaction: Interaction, plan: CyclePlan) -> None:
             nonlocal recorded
@@ -561,23 +906,35 @@ class LoopSession:
             self._record(interaction, cycle, plan.to_dict() if first else None, calls, on_progress)
             recorded = True
             made.extend((c.module, c.error) for c in calls)
+            done.append(interaction)
+            latest[:] = [plan]
+            self._check_limits()
 
         try:
             plan = self.loop.cycle(budget, on_interaction, step)
         except _Diverged as diverged:
             if recorded:
-                store.add_calls(diverged.calls)
+                self.recorder.add_calls(diverged.calls)
             else:
                 record = {**(diverged.plan or {}), "source": "replay diverged"}
-                store.record_cycle(CycleRecord(cycle, step, record), diverged.calls)
+                self.recorder.record_cycle(CycleRecord(cycle, step, record), diverged.calls)
             raise RunError(str(diverged)) from None
+        except _LimitReached:
+            plan = latest[0]
+            ended = len(done) >= min(len(plan.skills), budget) or (
+                not done[-1].outcome.succeeded and self.loop.config.stop_on_failure
+            )
+            if ended:  # nothing of the plan is left for a resume: the cycle is complete, timings and all
+                seconds = {k: v - before.get(k, 0.0) for k, v in self.loop.timings.seconds.items()}
+                store.update_cycle(cycle, {**plan.to_dict(), "seconds": seconds})
+            raise
         seconds = {k: v - before.get(k, 0.0) for k, v in self.loop.timings.seconds.items()}
         record = {**plan.to_dict(), "seconds": seconds}
         if recorded:
             store.update_cycle(cycle, record)
         else:
             calls = [call_record(c, cycle, None) for c in plan.calls]
-            store.record_cycle(CycleRecord(cycle, step, record), calls)
+            self.recorder.record_cycle(CycleRecord(cycle, step, record), calls)
             made.extend((c.module, c.error) for c in calls)
             misses = [c.error for c in calls if c.error.startswith(REPLAY_MISS)]
             if misses:
@@ -639,12 +996,14 @@ class LoopSession:
             try:
                 self._record(interaction, unfinished.cycle, None, calls, on_progress)
             except _Diverged as diverged:
-                self.store.add_calls(diverged.calls)
+                self.recorder.add_calls(diverged.calls)
                 raise RunError(str(diverged)) from None
             made.extend((c.module, c.error) for c in calls)
             before = after
             if not outcome.succeeded and loop.config.stop_on_failure:
                 break
+            if offset + 1 < len(unfinished.skills):
+                self._check_limits()  # the rest of the plan is then what the next resume executes
         loop._observation, loop._current = observation, before
         seconds = {k: v - timings.get(k, 0.0) for k, v in loop.timings.seconds.items()}
         self.store.update_cycle(unfinished.cycle, {**unfinished.record, "seconds": seconds})
@@ -662,10 +1021,15 @@ class LoopSession:
         last = next(error for module, error in reversed(calls) if module in failed and error)
         if len(last) > 400:
             last = last[:400] + "..."
+        backends = list(dict.fromkeys(self.backends.get(m, "?") for m in failed))
+        named = (
+            f"model {backends[0]}"
+            if len(backends) == 1
+            else "models " + ", ".join(f"the {m}'s {self.backends.get(m, '?')}" for m in failed)
+        )
         raise RunError(
-            f"{modules} produced nothing usable in {self._failed_cycles} cycles in a row (model "
-            f"{self.backend or '?'}); last error: {last} (every call is in the run store; check the model server, "
-            "or raise --max-failed-cycles)"
+            f"{modules} produced nothing usable in {self._failed_cycles} cycles in a row ({named}); last error: "
+            f"{last} (every call is in the run store; check the model server, or raise --max-failed-cycles)"
         )
 
     def _begin_episode(self, step: int) -> None:
@@ -690,15 +1054,6 @@ def _failed_modules(calls: Sequence[tuple[str, str]]) -> list[str]:
 def _diverged_message(error: str) -> str:
     what = error.removeprefix("model error: ")
     return f"the replay diverged from its recording ({what}); nothing of this interaction was recorded"
-
-
-def _models_label(models: ChatModel | Mapping[str, ChatModel] | None) -> str:
-    """How the stop message names models passed in: by their names."""
-    if models is None:
-        return ""
-    if isinstance(models, Mapping):
-        return ", ".join(f"{module} {getattr(m, 'name', m)}" for module, m in models.items())
-    return str(getattr(models, "name", models))
 
 
 # --- records ----------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 A `Method` is a name (``ive``, ``random``, ``no-memory``, ``sac-rnd``, ...), the agent config it
 runs (an `ive.runs.AgentConfig` whose non-default fields are what make the method) and the factory
 of the session that runs it. Names combine with ``+`` when they configure the same kind of agent
-(``rule+no-memory``), and a model backend follows ``@`` (``ive@gpt-4o``). `method_name` is the
+(``rule+no-memory``), and the modules' backends follow ``@``: one for all (``ive@gpt-4o``) or one per
+module (``ive@explorer=gpt-4o``, ``ive@describer=ollama:qwen2.5vl,explorer=gpt-4o``). `method_name` is the
 inverse: the name a config's agent goes by, read from the same registry, so the names a comparison
 prints and the configs it runs cannot drift apart.
 """
@@ -11,6 +12,7 @@ prints and the configs it runs cannot drift apart.
 from __future__ import annotations
 
 import importlib.util
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -146,12 +148,16 @@ def get_method(name: str) -> Method:
 
 
 def parse_method(text: str) -> AgentConfig:
-    """The agent config a method name means: ``ive``, ``no-memory+no-verifier``, ``rule@replay:DIR``.
+    """The agent config a method name means: ``ive``, ``no-memory+no-verifier``, ``rule@replay:DIR``,
+    ``ive@explorer=gpt-4o``, ``no-memory@describer=ollama:qwen2.5vl,explorer=gpt-4o``.
 
-    Names joined by ``+`` must configure the same kind of agent and not set one field two ways; what
-    follows ``@`` is a model backend spec for an agent that takes one (`model` field).
+    Names joined by ``+`` must configure the same kind of agent and not set one field two ways. What follows
+    ``@`` chooses the backends of an agent's modules (its `AgentConfig.module_fields`): a bare spec for every
+    module the names leave free (``ive@gpt-4o``: all three; ``rule@gpt-4o``: all but the rule explorer), and
+    ``MODULE=CHOICE`` pairs, comma-separated, for one module each (a spec or an offline name); a bare spec
+    first and pairs after it: every free module on the spec but those.
     """
-    name, at, model = text.strip().partition("@")
+    name, at, backends = text.strip().partition("@")
     parts = [p.strip() for p in name.split("+")]
     chosen = [get_method(part) for part in parts]
     if len(chosen) > 1:
@@ -162,34 +168,83 @@ def parse_method(text: str) -> AgentConfig:
     if len(kinds) > 1:
         raise MethodError(f"{' and '.join(parts)} run different kinds of agent and do not combine; got {text!r}")
     merged: dict[str, Any] = {}
+    setters: dict[str, str] = {}
     for method in chosen:
         for key, value in method.overrides.items():
             if key in merged and merged[key] != value:
                 raise MethodError(f"{text!r}: the methods set {key} two ways ({merged[key]!r} and {value!r})")
             merged[key] = value
-    agent = type(chosen[0].agent)(**merged)
+            setters[key] = method.name
+    agent_type = type(chosen[0].agent)
     if at:
-        model = model.strip()
-        if not model:
-            raise MethodError(f"{text!r} names no model after '@' (e.g. ive@gpt-4o)")
-        if "model" not in {f.name for f in fields(agent)}:
-            raise MethodError(f"{name!r} uses no model; only the IVE loop and its ablations take '@MODEL'")
-        agent = agent.replace(model=model)
-    return agent
+        merged.update(_module_choices(agent_type, backends.strip(), setters, text, name))
+    return agent_type(**merged)
+
+
+def _module_choices(
+    agent_type: type[AgentConfig], text: str, fixed: Mapping[str, str], whole: str, name: str
+) -> dict[str, str]:
+    """What follows ``@`` in `whole` as module fields of `agent_type`; `fixed`: the fields the names set, by
+    which method."""
+    modules = agent_type.module_fields
+    if not text:
+        raise MethodError(f"{whole!r} names no model after '@' (e.g. ive@gpt-4o, ive@explorer=gpt-4o)")
+    if not modules:
+        raise MethodError(f"{name!r} uses no model; only the IVE loop and its ablations take '@MODEL'")
+    choices: dict[str, str] = {}
+    explicit: set[str] = set()
+    named = "|".join(re.escape(m) for m in modules)
+    for piece in re.split(rf",\s*(?=(?:{named})\s*=)", text):
+        key, equals, value = piece.partition("=")
+        key = key.strip()
+        if not (equals and re.fullmatch(r"[A-Za-z_]+", key)):  # a bare spec (it may hold '=': ',mmproj=')
+            free = [m for m in modules if m not in fixed]
+            choices.update({m: piece.strip() for m in free if m not in choices})
+            continue
+        if key not in modules:
+            raise MethodError(f"{whole!r}: {key!r} is no module; '@' takes {', '.join(modules)} (MODULE=SPEC)")
+        if key in fixed:
+            raise MethodError(f"{whole!r}: {fixed[key]!r} sets the {key} already")
+        if not value.strip():
+            raise MethodError(f"{whole!r} names no model for the {key} (e.g. {key}=gpt-4o)")
+        if key in explicit:
+            raise MethodError(f"{whole!r} sets the {key} twice")
+        explicit.add(key)
+        choices[key] = value.strip()
+    return choices
 
 
 def method_name(agent: AgentConfig) -> str:
     """The name `agent` goes by: the registered methods of its kind whose overrides it has, joined by
-    ``+`` (the kind's base method when it has none), then ``@`` and its model backend, if any."""
+    ``+`` (the kind's base method when it has none), then ``@`` and its modules' backends, if any: one
+    spec when every module the names leave free uses it (``ive@gpt-4o``, ``rule@gpt-4o``), else
+    ``MODULE=CHOICE`` for each free module off its default (``ive@explorer=gpt-4o``). `parse_method`
+    reads it back to the same config."""
     same_kind = [m for m in _METHODS.values() if type(m.agent) is type(agent)]
     if not same_kind:
         raise MethodError(f"no registered method runs an agent of kind {agent.kind!r}")
-    matching = [m.name for m in same_kind if m.overrides and _has(agent, m.overrides)]
-    if not matching:
+    matched = [m for m in same_kind if m.overrides and _has(agent, m.overrides)]
+    names = [m.name for m in matched]
+    if not names:
         bases = [m.name for m in same_kind if not m.overrides]
-        matching = bases[:1] or [same_kind[0].name]
-    label = agent.model_label
-    return "+".join(matching) + (f"@{label}" if label else "")
+        names = bases[:1] or [same_kind[0].name]
+    label = _modules_label(agent, {key for m in matched for key in m.overrides})
+    return "+".join(names) + (f"@{label}" if label else "")
+
+
+def _modules_label(agent: AgentConfig, fixed: set[str]) -> str:
+    """What `method_name` writes after ``@`` (empty for none); `fixed`: the fields the names set."""
+    modules = type(agent).module_fields
+    if not modules:
+        return agent.model_label or ""
+    default = type(agent)()
+    free = [m for m in modules if m not in fixed]
+    changed = {m: getattr(agent, m) for m in free if getattr(agent, m) != getattr(default, m)}
+    if not changed:
+        return ""
+    if len(changed) == len(free) and len(set(changed.values())) == 1:
+        return next(iter(changed.values()))
+    return ",".join(f"{m}={v}" for m, v in changed.items())
 
 
 def method_for(agent: AgentConfig) -> Method:

@@ -9,6 +9,7 @@ It reads calls structurally (`ModuleCall`), so ``ive.models`` does not import th
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -19,36 +20,66 @@ from .base import ChatRequest, Completion, Message, Usage
 # --- prices ---------------------------------------------------------------------------------------
 
 PRICES_AS_OF = "2026-06"
-"""When the price table was last checked: OpenAI's list prices (platform.openai.com/docs/pricing),
-unchanged for these models since 2024-08. Standard tier, no cached-input or batch discounts."""
+"""When the price table was last checked: OpenAI's standard-tier list prices (platform.openai.com/docs/pricing),
+as the pricing trackers quoting that page gave them in March to June 2026 (not batch, flex or priority tiers).
+Update the table and this date together; `ive explore --max-cost` trusts them."""
 
-PRICES_USD_PER_MILLION_TOKENS: dict[str, tuple[float, float]] = {
-    # model id (or id prefix): (input, output) in USD per 1M tokens
-    "gpt-4o-2024-05-13": (5.00, 15.00),
-    "gpt-4o-mini": (0.15, 0.60),
-    "gpt-4o": (2.50, 10.00),
+
+@dataclass(frozen=True)
+class Price:
+    """A model's list price in USD per million tokens: prompt tokens (`input`), completion tokens (`output`),
+    and prompt tokens served from the provider's prompt cache (`cached_input`; None: no discount)."""
+
+    input: float
+    output: float
+    cached_input: float | None = None
+
+
+PRICES_USD_PER_MILLION_TOKENS: dict[str, Price] = {
+    # model id: Price(input, output, cached input), USD per 1M tokens, as of PRICES_AS_OF
+    "gpt-4o": Price(2.50, 10.00, 1.25),
+    "gpt-4o-2024-05-13": Price(5.00, 15.00),
+    "gpt-4o-mini": Price(0.15, 0.60, 0.075),
+    "gpt-4.1": Price(2.00, 8.00, 0.50),
+    "gpt-4.1-mini": Price(0.40, 1.60, 0.10),
+    "gpt-4.1-nano": Price(0.10, 0.40, 0.025),
+    "o3": Price(2.00, 8.00, 0.50),
+    "o3-mini": Price(1.10, 4.40, 0.55),
+    "o4-mini": Price(1.10, 4.40, 0.275),
+    "gpt-5": Price(1.25, 10.00, 0.125),
+    "gpt-5-mini": Price(0.25, 2.00, 0.025),
+    "gpt-5-nano": Price(0.05, 0.40, 0.005),
 }
+"""The one price table: every OpenAI model ive prices, by id. A dated snapshot of a listed id
+(``gpt-4o-2024-08-06``) has its family's price unless listed itself; any other id has none."""
+
+_SNAPSHOT = re.compile(r"-\d{4}-\d{2}-\d{2}$")
 
 
-def price_of(model: str) -> tuple[float, float] | None:
-    """The (input, output) price per 1M tokens of `model`, by longest matching id prefix, or None.
+def price_of(model: str) -> Price | None:
+    """The list price of `model` (`PRICES_USD_PER_MILLION_TOKENS`), or None when it has none.
 
-    Dated snapshots resolve to their family (``gpt-4o-mini-2024-07-18`` -> ``gpt-4o-mini``); a
-    provider prefix (``openai/gpt-4o``) is ignored. Unknown and local models have no price.
+    A dated snapshot resolves to its family (``gpt-4o-mini-2024-07-18`` -> ``gpt-4o-mini``) unless the
+    snapshot is listed itself (``gpt-4o-2024-05-13``); a provider prefix (``openai/gpt-4o``) is ignored.
+    Other variants (``gpt-4o-realtime-preview``), local and unknown models have no price: their calls
+    cost $0 as far as ive counts.
     """
     key = model.strip().lower().rsplit("/", 1)[-1]
-    matches = [name for name in PRICES_USD_PER_MILLION_TOKENS if key == name or key.startswith(name + "-")]
-    if not matches:
-        return None
-    return PRICES_USD_PER_MILLION_TOKENS[max(matches, key=len)]
+    if key in PRICES_USD_PER_MILLION_TOKENS:
+        return PRICES_USD_PER_MILLION_TOKENS[key]
+    return PRICES_USD_PER_MILLION_TOKENS.get(_SNAPSHOT.sub("", key))
 
 
 def estimate_cost(model: str, usage: Usage) -> float | None:
-    """USD cost of `usage` on `model` at the list prices of `PRICES_AS_OF`; None when unknown."""
+    """USD cost of `usage` on `model` at the list prices of `PRICES_AS_OF` (cached prompt tokens at the
+    cached-input price); None when the model has no price."""
     price = price_of(model)
     if price is None:
         return None
-    return (usage.prompt_tokens * price[0] + usage.completion_tokens * price[1]) / 1_000_000
+    cached = min(max(getattr(usage, "cached_prompt_tokens", 0), 0), usage.prompt_tokens)
+    cached_price = price.input if price.cached_input is None else price.cached_input
+    spent = (usage.prompt_tokens - cached) * price.input + cached * cached_price
+    return (spent + usage.completion_tokens * price.output) / 1_000_000
 
 
 # --- records --------------------------------------------------------------------------------------

@@ -64,8 +64,12 @@ class ChatRequest:
 
 @dataclass(frozen=True)
 class Usage:
+    """Tokens a backend reported for one completion; `cached_prompt_tokens` are the part of `prompt_tokens`
+    the provider served from its prompt cache (billed at the cached-input price, `ive.models.accounting`)."""
+
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    cached_prompt_tokens: int = 0
 
     @property
     def total_tokens(self) -> int:

@@ -250,9 +250,11 @@ class OpenAIChatModel:
                 logger.warning("%r: a reply of %d characters was cut to %d", self, len(text), self.max_reply_chars)
                 self._warned_long = True
             text, finish_reason = cap_reply(text, self.max_reply_chars), "length"
+        details = getattr(response.usage, "prompt_tokens_details", None)  # OpenAI's prompt caching
         usage = Usage(
             prompt_tokens=int(getattr(response.usage, "prompt_tokens", 0) or 0),
             completion_tokens=int(getattr(response.usage, "completion_tokens", 0) or 0),
+            cached_prompt_tokens=int(getattr(details, "cached_tokens", 0) or 0),
         )
         model = getattr(response, "model", None) or self.model
         return Completion(

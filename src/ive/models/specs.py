@@ -9,6 +9,7 @@ Grammar (``[...]`` optional)::
     llama-server:MODEL[@URL]             llama.cpp / llama-cpp-python server (default :8080), GBNF grammars
     openai-compat:MODEL@URL              any other OpenAI-compatible server
     llamacpp:PATH.gguf[,mmproj=PATH]     a GGUF in process (extra ``local``), with a projector for images
+    llamacpp:gemma3-270m                 a GGUF a PyPI package ships, by name (`llama_cpp_local.PACKAGED_MODELS`)
     PATH.gguf                            the same
     replay:DIR_OR_FILE                   replay a recording: DIR/model_cache.sqlite, or the file itself
 
@@ -26,7 +27,8 @@ uses to add one::
 `check_spec` checks a spec as far as can be done without building its backend (an API key for
 OpenAI, llama-cpp-python and the GGUF file for ``llamacpp``, a readable recording for ``replay``), so
 a run can refuse a spec before it creates anything; `connection_options` gives the ``timeout`` and
-``max_retries`` options to the backends that take them.
+``max_retries`` options to the backends that take them; `has_price` says whether a spec's calls cost
+anything ive can count (what ``--max-cost`` can enforce).
 
 This module only parses specs and builds the backend; it knows nothing of what the backends are
 asked, and it imports a backend's SDK only when that backend is built.
@@ -339,6 +341,18 @@ def connection_options(
     return {name: value for name, value in wanted.items() if name in accepted and value is not None}
 
 
+def has_price(spec: str | BackendSpec) -> bool:
+    """Whether the calls of `spec`'s backend cost anything ive can count: a server's model with a list price
+    (`ive.models.accounting.price_of`: ``gpt-4o``, or ``openai-compat:gpt-4o@URL`` behind a proxy; a call is
+    priced by the model its reply names). Local models (``ollama:qwen2.5vl``), llama.cpp in process and
+    replays (nothing is spent again) cost $0 here; their calls still count."""
+    from .accounting import price_of
+
+    parsed = parse_spec(spec) if isinstance(spec, str) else spec
+    backend = _BACKENDS.get(parsed.kind)
+    return backend is not None and backend.takes == "server" and price_of(parsed.model) is not None
+
+
 def _check_openai(spec: BackendSpec) -> None:
     """OpenAI itself needs a key: ``OPENAI_API_KEY`` (a server given as a URL, or ``OPENAI_BASE_URL``, does not)."""
     if spec.base_url is not None or os.environ.get("OPENAI_BASE_URL", "").strip():
@@ -357,9 +371,11 @@ def _check_llama_cpp(spec: BackendSpec) -> None:
             "the in-process llama.cpp backend needs llama-cpp-python: pip install 'ive[local]' "
             "(or: pip install 'llama-cpp-python[server]>=0.3,<0.4')"
         )
-    for what, path in (("GGUF model", spec.model), ("projector", spec.projector)):
-        if path is not None and not Path(path).expanduser().is_file():
-            raise ModelError(f"no {what} file at {path}")
+    from .llama_cpp_local import check_model  # a path, or a packaged model's name (llamacpp:gemma3-270m)
+
+    check_model(spec.model)
+    if spec.projector is not None and not Path(spec.projector).expanduser().is_file():
+        raise ModelError(f"no projector file at {spec.projector}")
 
 
 def _check_replay(spec: BackendSpec) -> None:

@@ -89,9 +89,24 @@ class AgentConfig:
     A subclass sets the class attribute `kind`, declares its knobs as fields with defaults, checks
     them in `__post_init__` (raising `ConfigError`), and is registered with `register_agent_config`.
     `models` names the model backends it uses (empty for an offline agent).
+
+    Class attributes a kind may set:
+        module_fields: the fields that choose a module's implementation, an offline one by name or a
+            model backend spec; what ``@`` sets in a method name (``ive@explorer=gpt-4o``). Empty for
+            an agent that takes no model.
+        limit_fields: knobs that only decide where a run stops (a budget of model calls or dollars):
+            a resumed run may change them, and two runs that differ only in them are the same run.
+    `upgrade` turns an older config.json record of the kind into today's fields.
     """
 
     kind: ClassVar[str] = ""
+    module_fields: ClassVar[tuple[str, ...]] = ()
+    limit_fields: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def upgrade(cls, record: dict[str, Any]) -> dict[str, Any]:
+        """`record` (a config.json's fields of this kind, ``type`` removed) in today's fields; as it is here."""
+        return record
 
     @property
     def models(self) -> tuple[str, ...]:
@@ -139,7 +154,8 @@ def agent_config_from_dict(record: Any) -> AgentConfig:
     if config_type is None:
         known = ", ".join(sorted(_AGENT_CONFIGS)) or "none yet (import ive.methods to register ive's own)"
         raise ConfigError(f"unknown agent type {kind!r}; registered: {known}")
-    return _build(config_type, {k: v for k, v in record.items() if k != "type"}, f"agent {kind!r}")
+    fields_ = config_type.upgrade({k: v for k, v in record.items() if k != "type"})
+    return _build(config_type, fields_, f"agent {kind!r}")
 
 
 # --- the run --------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from ive.models.accounting import CallTotals
 from ive.runs.config import ExploreConfig
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, PoseRecord, RunStore, Snapshot, StepRecord
 from ive.scene.graph import SceneGraph
@@ -36,12 +37,16 @@ FRAMES_DIR = "frames"
 
 @dataclass(frozen=True)
 class Progress:
-    """Where a run stands, for progress bars: interactions done, unique evaluation graphs, failures."""
+    """Where a run stands, for progress bars: interactions done, unique evaluation graphs, failures, and what its
+    model calls took so far (calls, tokens, US dollars at list price; `cost_usd` None while no call was priced)."""
 
     step: int
     total: int
     unique_graphs: int
     failures: int
+    model_calls: int = 0
+    tokens: int = 0
+    cost_usd: float | None = None
 
 
 OnProgress = Callable[[Progress], None]
@@ -125,6 +130,8 @@ class Recorder:
         self.seen: set[str] = set()
         self.failures = 0
         self.steps_done = 0
+        self.calls = CallTotals.of(store.model_calls())
+        """Every model call the store holds, summed (what a run's limits are checked against)."""
         self._clock = time.perf_counter()
         for episode in store.episodes():
             self.seen.add(episode.eval_graph)
@@ -190,6 +197,21 @@ class Recorder:
         self.seen.add(evaluation)
         self.failures += not succeeded
         self.steps_done = step + 1
+        self._count(calls)
+
+    def record_cycle(self, cycle: CycleRecord, calls: Sequence[CallRecord] = ()) -> None:
+        """Record a cycle that executed nothing, with its model calls (`RunStore.record_cycle`)."""
+        self.store.record_cycle(cycle, calls)
+        self._count(calls)
+
+    def add_calls(self, calls: Sequence[CallRecord]) -> None:
+        """Record model calls of a cycle already stored that no interaction carries (`RunStore.add_calls`)."""
+        self.store.add_calls(calls)
+        self._count(calls)
+
+    def _count(self, calls: Sequence[CallRecord]) -> None:
+        for call in calls:
+            self.calls = self.calls.add(call)
 
     def _world_state(self) -> bytes | None:
         """The world's exact state now, or None (a world that cannot save one, now or at all)."""
@@ -202,7 +224,11 @@ class Recorder:
             return None
 
     def progress(self) -> Progress:
-        return Progress(self.steps_done, self.config.steps, len(self.seen), self.failures)
+        calls = self.calls
+        cost = calls.cost_usd if calls.priced_calls else None
+        return Progress(
+            self.steps_done, self.config.steps, len(self.seen), self.failures, calls.calls, calls.total_tokens, cost
+        )
 
     def _save_frames(self, observation: Observation, stem: str) -> None:
         if not self.config.save_frames:

@@ -6,7 +6,8 @@ calls it made, so a run killed at any moment (kill -9 included) holds only compl
 cheap; a process crash cannot lose a committed row.
 
 Tables (JSON in TEXT columns, scene graphs in the paper's text format):
-  meta(key, value)            config, method, start time, versions
+  meta(key, value)            config, method, each module's backend, start time, versions, why the run
+                              stopped early (``stopped``: a limit reached) and the limits set on resume
   episodes(episode, ...)      seed and starting graphs and poses of each episode
   cycles(cycle, first_step, record)   one plan: retrieved graphs, proposals, verdicts, executed skills
   steps(step, ...)            one interaction: skill, outcome, agent and evaluation graphs, poses
@@ -434,11 +435,13 @@ class RunStore:
             )  # fmt: skip
 
     def call_totals(self) -> dict[str, Any]:
-        """Calls, failed calls, tokens, latency and cost over the whole run."""
+        """Calls, failed calls, tokens, latency and cost over the whole run. The cost is what the live calls
+        cost at list price (None when none was priced): a replayed call spent nothing again, as in
+        `ive.models.accounting.CallTotals`."""
         row = self._db.execute(
             "SELECT COUNT(*), COALESCE(SUM(error != ''), 0), COALESCE(SUM(prompt_tokens), 0), "
-            "COALESCE(SUM(completion_tokens), 0), COALESCE(SUM(latency_s), 0), SUM(cost_usd), "
-            "COALESCE(SUM(cached), 0) FROM model_calls"
+            "COALESCE(SUM(completion_tokens), 0), COALESCE(SUM(latency_s), 0), "
+            "SUM(CASE WHEN cached = 0 THEN cost_usd END), COALESCE(SUM(cached), 0) FROM model_calls"
         ).fetchone()
         calls, failed, prompt, completion, latency, cost, cached = row
         return {

@@ -68,7 +68,16 @@ def entropy_curve(interactions: list[Step]) -> list[float]:
 def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
     """The metrics of the run in `store` (see `metrics_of`); its method name is the one the store records."""
     steps, cycles, episodes = list(store.steps()), list(store.cycles()), list(store.episodes())
-    return metrics_of(config, steps, cycles, episodes, store.call_totals(), method=store.get_meta("method", ""))
+    method, stopped = store.get_meta("method", ""), stopped_message(store)
+    return metrics_of(config, steps, cycles, episodes, store.call_totals(), method=method, stopped=stopped)
+
+
+def stopped_message(store: RunStore) -> str | None:
+    """Why the run in `store` stopped before its budget when it was asked to (a limit reached), or None."""
+    stopped = store.get_meta("stopped")
+    if not isinstance(stopped, dict):
+        return None
+    return str(stopped.get("message") or "") or None
 
 
 def metrics_of(
@@ -78,10 +87,13 @@ def metrics_of(
     episodes: Sequence[EpisodeRecord],
     call_totals: Mapping[str, Any],
     method: str = "",
+    stopped: str | None = None,
 ) -> dict[str, Any]:
     """The metrics of a run from its records (for a caller that has read them already): Appendix A on the
     evaluation graphs, new unique graphs per interaction, failures, time by phase, model-call totals and
-    model failures (``failed_model_calls``; ``model_fallback_cycles``, cycles with no usable plan).
+    model failures (``failed_model_calls``; ``model_fallback_cycles``, cycles with no usable plan), which
+    implementation or backend each module used (``modules``), the run's limits and, for a run that stopped
+    at one, why (``stopped``; None for a run that went to its budget).
     `method` is the run's method name (`ive.methods.method_name`), as its store's meta records it."""
     interactions = interactions_of(steps, episodes)
     if not interactions:
@@ -106,6 +118,9 @@ def metrics_of(
         "method": method,
         "offline": config.offline,
         "model": config.agent.model_label,
+        "modules": dict(getattr(config.agent, "modules", {}) or {}),
+        "limits": {name: getattr(config.agent, name) for name in type(config.agent).limit_fields},
+        "stopped": stopped,
         "preset": config.world.preset,
         "oracle": config.world.oracle,
         "seed": config.seed,

@@ -17,7 +17,7 @@ objects, agents or the oracle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -77,6 +77,14 @@ def front_camera(height: int = 128, width: int = 256) -> CameraConfig:
         height=height,
         width=width,
     )
+
+
+def resized(config: CameraConfig, height: int, width: int) -> CameraConfig:
+    """The same camera with an image of `height` x `width`: same pose and vertical view, grown where the new
+    image is narrower than the old so that it still shows the whole width the old one did."""
+    narrower = (config.width / config.height) / (width / height)
+    view_height = config.view_height * max(1.0, narrower)
+    return replace(config, height=height, width=width, view_height=view_height)
 
 
 def _aspect_pad(height: int, width: int) -> float:
@@ -207,4 +215,4 @@ def _pose(view: tuple[float, ...]) -> np.ndarray:
     return np.linalg.inv(camera_from_world_gl) @ gl_to_cv
 
 
-__all__ = ["BACKGROUND_ID", "CameraConfig", "CameraModel", "front_camera", "top_camera"]
+__all__ = ["BACKGROUND_ID", "CameraConfig", "CameraModel", "front_camera", "resized", "top_camera"]

@@ -54,11 +54,19 @@ from typing import Any
 import numpy as np
 
 from ive.scene.graph import SceneGraph
-from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE, CameraView, Observation, PickPlaceResult, Workspace
+from ive.world import (
+    BACKGROUND_ID,
+    DEFAULT_WORKSPACE,
+    CameraView,
+    Observation,
+    PickPlaceResult,
+    Workspace,
+    check_image_size,
+)
 
 from ._bullet import pybullet as p
 from .bodies import ShapeCache, create_object, create_table, set_asleep
-from .camera import CameraConfig, CameraModel, front_camera, top_camera
+from .camera import CameraConfig, CameraModel, front_camera, resized, top_camera
 from .oracle import (
     CONTACT_TOLERANCE,
     DEFAULT_ORACLE,
@@ -186,6 +194,7 @@ class TabletopEnv:
         height, width = image_size
         configs = cameras if cameras is not None else (top_camera(height, width), front_camera(height, width))
         self._cameras = tuple(CameraModel.from_config(c, workspace) for c in configs)
+        self._sized_cameras: dict[tuple[int, int], tuple[CameraModel, ...]] = {}  # render_views(size)'s
         self.physics = physics
         self.oracle = oracle_named(oracle)
         self.workspace = workspace
@@ -379,9 +388,28 @@ class TabletopEnv:
             self._observation = Observation(views=self.render_views(), objects=self.object_ids)
         return self._observation
 
-    def render_views(self) -> dict[str, CameraView]:
-        """Render every camera now (uncached)."""
-        return {cam.config.name: cam.render(self._client, self._object_of_body) for cam in self._cameras}
+    def render_views(self, size: tuple[int, int] | None = None) -> dict[str, CameraView]:
+        """Render every camera now (uncached), at its own image size or at `size` (height, width): the same
+        cameras at another resolution (`ive.world.RendersViews`; what a model is shown with `--image-size`),
+        the vertical view grown for an image narrower than the camera's own so the table still fits."""
+        cameras = self._cameras if size is None else self._cameras_at(check_image_size(size))
+        return {cam.config.name: cam.render(self._client, self._object_of_body) for cam in cameras}
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(height, width) of the first camera's images, those `observe()` gives."""
+        config = self._cameras[0].config
+        return (config.height, config.width)
+
+    def _cameras_at(self, size: tuple[int, int]) -> tuple[CameraModel, ...]:
+        if size not in self._sized_cameras:
+            self._sized_cameras[size] = tuple(
+                cam
+                if (cam.config.height, cam.config.width) == size
+                else CameraModel.from_config(resized(cam.config, *size), self.workspace)
+                for cam in self._cameras
+            )
+        return self._sized_cameras[size]
 
     def pick_place(
         self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
