@@ -512,12 +512,24 @@ def compare(
         str | None,
         typer.Option(help="Methods with a model: the size of the views they are shown (as explore).", metavar="HxW"),
     ] = None,
+    downstream: Annotated[
+        bool,
+        typer.Option(
+            "--downstream",
+            help="Then train and test a world model and a goal-conditioned policy on every run (extra 'learn'), "
+            "into OUT/downstream; as `ive downstream compare OUT`.",
+        ),
+    ] = False,
+    downstream_tiny: Annotated[
+        bool, typer.Option("--downstream-tiny", help="With --downstream: the CI sizes (about a minute per run).")
+    ] = False,
 ) -> None:
     """Run several methods over several seeds, then write a table (Markdown, CSV) and the paper's figures.
 
     Finished runs are skipped and interrupted ones resumed, so rerunning the same command resumes a
     comparison. A failed run is reported and leaves the others be. A run stopped at --max-calls or
-    --max-cost is left out of the table; rerun with a higher limit to finish it.
+    --max-cost is left out of the table; rerun with a higher limit to finish it. With --downstream the
+    downstream models are trained after the runs (resumable too) and join the table and the report.
     """
     from ive.compare import CompareError, parse_methods, parse_seeds
     from ive.compare import compare as run_compare
@@ -556,6 +568,8 @@ def compare(
     typer.echo(result.table_md.read_text())
     for path in (result.table_md, result.table_csv, *result.figures):
         typer.echo(f"wrote:   {path}")
+    if downstream and not result.failed:
+        _compare_downstream(out, downstream_tiny)
     if report:
         from ive.report import write_report
 
@@ -568,6 +582,13 @@ def compare(
             console.print(f"[bold red]failed:[/] {job.method} seed {job.seed}: {first_line}", highlight=False)
         console.print(f"rerun to retry; details in {out / 'comparison.json'}")
         raise typer.Exit(code=1)
+
+
+def _compare_downstream(out: Path, tiny: bool) -> None:
+    """`ive compare --downstream`: the downstream models of every finished run of the comparison in `out`."""
+    from ive.downstream.cli import downstream_compare
+
+    downstream_compare(out, tiny=tiny)
 
 
 def _warn_unenforced(methods: list[str], limits: dict) -> None:
@@ -726,6 +747,16 @@ def _register_play_commands() -> None:
 
 
 _register_play_commands()
+
+
+def _register_downstream_commands() -> None:
+    from ive.downstream.cli import downstream_app, export
+
+    app.command("export")(export)
+    app.add_typer(downstream_app, name="downstream")
+
+
+_register_downstream_commands()
 
 
 @app.command()

@@ -629,6 +629,7 @@ def comparison_page(out: Path, runs: bool = False) -> str:
     ]
     body += _comparison_figures(comparison.out)
     body += _comparison_tables(summaries)
+    body += _downstream_section(comparison.out)
     body += _jobs_table(comparison, metrics)
     return _page("ive comparison report", body)
 
@@ -649,6 +650,36 @@ def _comparison_figures(out: Path) -> list[str]:
         *(_figure(path, caption, width) for path, caption, width in present),
         "</div>",
         f'<p class="muted">Vector versions beside this file: {links}</p>',
+    ]
+
+
+def _downstream_section(out: Path) -> list[str]:
+    """The downstream models' table and figures, when ``ive compare --downstream`` (or ``ive downstream
+    compare``) has written them under ``out/downstream``; nothing otherwise."""
+    from ive.downstream.comparison import SUMMARY_FILE
+    from ive.downstream.report import summary_cells
+
+    folder = out / "downstream"
+    try:
+        summary = json.loads((folder / SUMMARY_FILE).read_text())
+        header, rows = summary_cells(summary["wm"], summary["bc"], summary["methods"])
+    except FileNotFoundError:
+        return []
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        return ["<h2>Downstream models</h2>", f"<p>{_e(folder / SUMMARY_FILE)} cannot be read: {_e(error)}</p>"]
+    figures = [
+        (folder / "wm" / "wm_predictions.png", "World model: held-out transitions, true and predicted next views"),
+        (folder / "bc" / "bc_goals.png", "Policy: goal images and the scenes reached"),
+    ]
+    return [
+        "<h2>Downstream models</h2>",
+        '<p class="sub">A world model and a goal-conditioned policy trained on each run\'s experience (equal data '
+        'budgets), mean ± sd over seeds. Per run in <a href="downstream/wm/wm_table.md">wm_table.md</a> and '
+        '<a href="downstream/bc/bc_table.md">bc_table.md</a>.</p>',
+        _table(header, rows, [False, False, *([True] * (len(header) - 2))]),
+        '<div class="figures">',
+        *(_figure(path, caption, 1180) for path, caption in figures if path.is_file()),
+        "</div>",
     ]
 
 

@@ -1,0 +1,316 @@
+"""The budgets, sizes and seeds of the downstream models, as frozen dataclasses written to each output's config.json.
+
+`WMConfig` (the DINO-WM-style world model, with its `EncoderConfig`) and `BCConfig` (the goal-conditioned
+Diffusion Policy) hold every knob of a training and its evaluation; `WMConfig.tiny()` / `BCConfig.tiny()` are
+the CI sizes. `reserved_seed` gives the layout seeds of the neutral sets (encoder pre-training, the world
+model's held-out set, the policy's evaluation scene): seeds no run can draw. This module knows nothing of
+torch, runs or simulators.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from ive.runs.config import ConfigError, check_count, check_number
+
+LEARN_MODULES = ("torch", "diffusers", "pytorch_msssim")
+"""What training needs (the `learn` extra); the LeRobot export needs only pyarrow (and av for --video)."""
+
+LEARN_INSTALL = "pip install 'ive[learn]' (torch==2.13.0 CPU build, diffusers, pytorch-msssim, pyarrow, av)"
+
+
+class DownstreamError(ValueError):
+    """Downstream input that cannot be used: a run without executed interactions, runs of different worlds,
+    a missing extra, an output directory holding another configuration. The message says which and why."""
+
+
+def require(*modules: str) -> None:
+    """DownstreamError naming the install command when one of `modules` (default: the `learn` extra) is missing."""
+    missing = [name for name in (modules or LEARN_MODULES) if importlib.util.find_spec(name) is None]
+    if missing:
+        raise DownstreamError(f"this needs {' and '.join(missing)}, which is not installed: {LEARN_INSTALL}")
+
+
+# --- seeds ---------------------------------------------------------------------------------------------
+
+SEED_PURPOSES = {"encoder": 1, "heldout": 2, "bc-scene": 3}
+"""What each reserved layout seed is for; the code is the seed's bits above 32."""
+
+
+def reserved_seed(purpose: str, seed: int, index: int) -> int:
+    """The layout seed of the `index`-th neutral layout for `purpose`, under the downstream `seed`.
+
+    A run's layouts come from `ive.runs.recorder.episode_seed`, which returns 32-bit values (< 2**32); these
+    are ``code * 2**32 + SeedSequence([seed, index], spawn_key=(code,))`` with ``code >= 1``, so they are
+    >= 2**32 and no run, of any seed, can ever lay out the same scene.
+    """
+    code = SEED_PURPOSES[purpose]
+    low = int(np.random.SeedSequence([seed, index], spawn_key=(code,)).generate_state(1)[0])
+    return (code << 32) + low
+
+
+# --- configs ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """The frozen patch encoder the world model reads frames through (DINOv2's place in DINO-WM).
+
+    Attributes:
+        kind: ``patch``: ive's conv patch encoder, pre-trained once as an autoencoder on neutral frames from
+            reserved layout seeds (`reserved_seed("encoder", ...)`), shared by every explorer; ``dinov2``: a
+            DINOv2 ViT (S/14 by default) loaded from `weights` (a checkpoint of Meta's `dinov2_vits14`).
+        weights: a trained encoder file (``encoder.pt`` of an earlier output) to reuse, or the DINOv2 checkpoint.
+        token_dim: channels of a patch token (``patch``); DINOv2's are its width (384 for ViT-S).
+        patch: pixels per patch side (16 on the 128 x 256 views: 8 x 16 = 128 tokens).
+        layouts, steps_per_layout: the neutral pre-training set: reserved layouts, random pick-places on each.
+        steps, batch_size, learning_rate: the autoencoder's training.
+    """
+
+    kind: str = "patch"
+    weights: str | None = None
+    token_dim: int = 64
+    patch: int = 16
+    layouts: int = 30
+    steps_per_layout: int = 10
+    steps: int = 1200
+    batch_size: int = 16
+    learning_rate: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("patch", "dinov2"):
+            raise ConfigError(f"encoder kind must be 'patch' or 'dinov2', got {self.kind!r}")
+        if self.kind == "dinov2" and not self.weights:
+            raise ConfigError("a dinov2 encoder needs --encoder-weights (a dinov2_vits14 checkpoint)")
+        if self.patch != 16:
+            raise ConfigError(f"the patch encoder's patch is 16 pixels, got {self.patch}")
+        for name in ("token_dim", "layouts", "steps_per_layout", "steps", "batch_size"):
+            check_count(f"encoder.{name}", getattr(self, name))
+        check_number("encoder.learning_rate", self.learning_rate, positive=True)
+
+
+@dataclass(frozen=True)
+class WMConfig:
+    """A DINO-WM-style world model: frozen encoder -> action-conditioned ViT predictor -> decoder, and its test.
+
+    Attributes:
+        seed: seeds the neutral sets, initialisation and batches.
+        view: the camera view modelled (``top``).
+        budget: executed transitions each explorer trains on (its first ones); None: the smallest explorer's count.
+        encoder: the frozen patch encoder.
+        action_embedding: dims of the action encoding tiled onto every patch token (DINO-WM: 10).
+        depth, heads, head_dim, mlp_dim, dropout: the ViT predictor (DINO-WM: 6, 16, 64, 2048, 0.1).
+        residual: the predictor outputs a change added to the current tokens (an identity start).
+        predictor_steps, predictor_batch, predictor_lr: AdamW training (DINO-WM: batch 32, 5e-4).
+        decoder_steps, decoder_batch, decoder_lr: Adam training of the decoder on true tokens (DINO-WM: 3e-4).
+        heldout_layouts, heldout_steps_per_layout: the shared, neutral test set (reserved layouts; transitions
+            in which the robot picked something).
+        checkpoint_every: training steps between checkpoints.
+        lpips_weights: a torchvision VGG16 state dict for LPIPS (None: LPIPS is reported "n/a: no weights").
+        lpips_linear: LPIPS's linear layers (``vgg.pth`` of the lpips package; found there when it is installed).
+        examples: held-out transitions drawn in the figure.
+    """
+
+    seed: int = 0
+    view: str = "top"
+    budget: int | None = None
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    action_embedding: int = 16
+    depth: int = 4
+    heads: int = 4
+    head_dim: int = 32
+    mlp_dim: int = 256
+    dropout: float = 0.1
+    residual: bool = True
+    predictor_steps: int = 1500
+    predictor_batch: int = 32
+    predictor_lr: float = 5e-4
+    decoder_steps: int = 800
+    decoder_batch: int = 16
+    decoder_lr: float = 3e-4
+    heldout_layouts: int = 12
+    heldout_steps_per_layout: int = 8
+    checkpoint_every: int = 100
+    lpips_weights: str | None = None
+    lpips_linear: str | None = None
+    examples: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.encoder, dict):
+            object.__setattr__(self, "encoder", _build(EncoderConfig, self.encoder, "encoder"))
+        if self.view not in ("top", "front"):
+            raise ConfigError(f"view must be 'top' or 'front', got {self.view!r}")
+        if self.budget is not None:
+            check_count("budget", self.budget, 2)
+        for name in ("action_embedding", "depth", "heads", "head_dim", "mlp_dim", "predictor_steps"):
+            check_count(name, getattr(self, name))
+        for name in ("predictor_batch", "decoder_steps", "decoder_batch", "heldout_layouts"):
+            check_count(name, getattr(self, name))
+        for name in ("heldout_steps_per_layout", "checkpoint_every", "examples"):
+            check_count(name, getattr(self, name))
+        for name in ("predictor_lr", "decoder_lr"):
+            check_number(name, getattr(self, name), positive=True)
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @classmethod
+    def tiny(cls, **changes: Any) -> WMConfig:
+        """A size for CI: trains and evaluates in well under two minutes on one CPU thread."""
+        encoder = EncoderConfig(token_dim=32, layouts=3, steps_per_layout=5, steps=60, batch_size=8)
+        base = cls(
+            encoder=encoder, depth=2, heads=2, mlp_dim=128, predictor_steps=150, predictor_batch=16,
+            decoder_steps=80, decoder_batch=8, heldout_layouts=2, heldout_steps_per_layout=4,
+            checkpoint_every=50, examples=2,
+        )  # fmt: skip
+        return replace(base, **changes)
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """A goal-conditioned Diffusion Policy (and its goal-free variant) and its test in the simulator.
+
+    Attributes:
+        seed: seeds the evaluation scene and goals, initialisation, batches and sampling.
+        budget: executed transitions each explorer trains on (its first ones); None: the smallest explorer's count.
+        image_size: (height, width) the top view is resized to for the policy.
+        horizon: actions per predicted chunk (one action is one pick-place; a multiple of 4 for the UNet).
+        n_action_steps: actions of a chunk executed before the policy looks again.
+        goal_horizon: hindsight goals are the frames 1..goal_horizon interactions ahead.
+        down_dims, kernel_size, step_embedding: the 1D conditional UNet (Diffusion Policy: 512/1024/2048, 5, 128).
+        features: the image encoder's output size (spatial-softmax keypoints and a pooled map).
+        train_steps, batch_size, learning_rate, weight_decay, warmup_steps, ema_decay: AdamW with a cosine
+            schedule and an EMA of the weights (Diffusion Policy: 1e-4, 1e-6, 500 warm-up, batch 64, for
+            hundreds of thousands of steps; at 1e-4 a CPU budget of two thousand steps ends before the policy
+            learns to read its goal, so the rate here is 1e-3).
+        diffusion_steps, inference_steps: DDPM training steps (squaredcos_cap_v2, epsilon prediction,
+            clip_sample) and the DDIM steps that sample an action.
+        goals: evaluation goals, half of one scripted skill and half of two, from one fixed scene on a
+            reserved layout seed; trials: rollouts per goal (Table 1: six goals, two trials, k/12).
+        max_actions: pick-places a goal-conditioned rollout may take.
+        free_rollouts, free_actions: the goal-free variant's rollouts from the same scene, and their length.
+        variants: which policies to train: ``goal`` (goal-conditioned), ``free`` (no goal).
+        checkpoint_every: training steps between checkpoints.
+    """
+
+    seed: int = 0
+    budget: int | None = None
+    image_size: tuple[int, int] = (64, 128)
+    horizon: int = 4
+    n_action_steps: int = 1
+    goal_horizon: int = 2
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    step_embedding: int = 64
+    features: int = 128
+    train_steps: int = 2000
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 200
+    ema_decay: float = 0.995
+    diffusion_steps: int = 100
+    inference_steps: int = 10
+    goals: int = 6
+    trials: int = 2
+    max_actions: int = 4
+    free_rollouts: int = 12
+    free_actions: int = 2
+    variants: tuple[str, ...] = ("goal", "free")
+    checkpoint_every: int = 100
+
+    def __post_init__(self) -> None:
+        for name in ("image_size", "down_dims", "variants"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        if self.budget is not None:
+            check_count("budget", self.budget, 2)
+        if len(self.image_size) != 2 or any(s % 8 or s <= 0 for s in self.image_size):
+            raise ConfigError(f"image_size must be (height, width), multiples of 8, got {self.image_size}")
+        check_count("horizon", self.horizon)
+        levels = len(self.down_dims) - 1
+        if self.horizon % (2**levels):
+            raise ConfigError(f"horizon must be a multiple of {2**levels} for {len(self.down_dims)} UNet levels")
+        check_count("n_action_steps", self.n_action_steps, 1, self.horizon)
+        check_count("goal_horizon", self.goal_horizon, 1, self.horizon)
+        for name in ("kernel_size", "step_embedding", "features", "train_steps", "batch_size", "diffusion_steps"):
+            check_count(name, getattr(self, name))
+        check_count("inference_steps", self.inference_steps, 1, self.diffusion_steps)
+        for name in ("goals", "trials", "max_actions", "free_rollouts", "free_actions", "checkpoint_every"):
+            check_count(name, getattr(self, name))
+        check_count("warmup_steps", self.warmup_steps, 0)
+        check_number("learning_rate", self.learning_rate, positive=True)
+        check_number("weight_decay", self.weight_decay)
+        if not 0 <= self.ema_decay < 1:
+            raise ConfigError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        unknown = set(self.variants) - {"goal", "free"}
+        if unknown or not self.variants:
+            raise ConfigError(f"variants must be some of 'goal', 'free'; got {list(self.variants)}")
+
+    @classmethod
+    def tiny(cls, **changes: Any) -> BCConfig:
+        """A size for CI: trains both variants and evaluates them in well under two minutes."""
+        base = cls(
+            image_size=(32, 64), down_dims=(32, 64), horizon=2, kernel_size=3, step_embedding=32, features=32,
+            train_steps=60, batch_size=16, warmup_steps=10, diffusion_steps=20, inference_steps=4, goals=2,
+            trials=1, max_actions=2, free_rollouts=2, free_actions=1, checkpoint_every=30,
+        )  # fmt: skip
+        return replace(base, **changes)
+
+
+# --- saving and loading ----------------------------------------------------------------------------------
+
+C = TypeVar("C", WMConfig, BCConfig)
+
+
+def config_dict(config: WMConfig | BCConfig) -> dict[str, Any]:
+    """The config as JSON-ready data."""
+    return json.loads(json.dumps(asdict(config)))
+
+
+def save_config(config: WMConfig | BCConfig, path: Path, extra: dict[str, Any] | None = None) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({**config_dict(config), **(extra or {})}, indent=2) + "\n")
+
+
+def claim_output(out: Path, config: WMConfig | BCConfig, runs: list[str], budget: int, job: str) -> None:
+    """Write ``out/config.json`` for a job on `runs`, or check that the one there is this job's, so that a
+    rerun resumes it and never mixes two jobs in one directory (DownstreamError if it differs)."""
+    record = {**config_dict(config), "runs": runs, "resolved_budget": budget}
+    path = Path(out) / "config.json"
+    if path.is_file():
+        try:
+            existing = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            existing = None
+        if existing != record:
+            raise DownstreamError(f"{out} holds another {job} job (its config.json differs): choose another --out")
+        return
+    save_config(config, path, {"runs": runs, "resolved_budget": budget})
+
+
+def load_config(config_type: type[C], path: Path) -> C:
+    """The config `save_config` wrote (extra keys it added are ignored)."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ConfigError(f"cannot read {path}: {error}") from None
+    names = {f.name for f in fields(config_type)}
+    return _build(config_type, {k: v for k, v in record.items() if k in names}, config_type.__name__)
+
+
+def _build(config_type: type, record: dict[str, Any], what: str) -> Any:
+    names = {f.name for f in fields(config_type)}
+    unknown = set(record) - names
+    if unknown:
+        raise ConfigError(f"{what}: unknown fields {sorted(unknown)}; expected some of {sorted(names)}")
+    try:
+        return config_type(**record)
+    except TypeError as error:
+        raise ConfigError(f"{what}: {error}") from None
