@@ -2,7 +2,8 @@
 
 - `explore(config, out, *, robot=None, tools=None, models=None)` and `resume(out)`: a recorded run.
 - `Method`, `register_method`, `methods()`: the methods ive can run, by name (the CLI, `ive compare`
-  and a run's config all read this registry); `parse_method("rule+no-memory@gpt-4o")` is the agent
+  and a run's config all read this registry); `parse_method("rule+no-memory@gpt-4o")` (one backend for every
+  module) or `parse_method("ive@explorer=gpt-4o,verifier=symbolic")` (one per module) is the agent
   config a name means and `method_name(agent)` the name a config goes by; `config_for(method, ...)`
   builds an `ive.runs.ExploreConfig` from a name and flat knobs.
 - `WorldKind`, `register_world`: the worlds a config can name (`tabletop` is ive's simulator).

@@ -8,14 +8,12 @@ touches something, releases, and lets the scene settle. Stacking and toppling th
 physics. The env also provides ground truth for evaluation only (`object_poses`, `contacts`,
 `evaluation_graph`); the agent must see only `observe()` and `objects`.
 
-Speed settings (`PhysicsConfig`) and what they trade, measured in `benchmarks/bench_sim.py`:
+Speed settings (`PhysicsConfig`) and what they trade (the figures are in BENCHMARKS.md, from
+`benchmarks/bench_sim.py` and `benchmarks/bench_carry.py`):
 
-- 240 Hz steps with 20 solver iterations (PyBullet's default is 50). Measured by waking every object
-  after a primitive and simulating one more second (`bench_sim.py --iterations 10,20,30`: about 120
-  random drops near other objects, over 6 scenes): objects then drift a median 0.14 mm (p90 0.6 mm)
-  with 20 iterations, against 0.41 mm (p90 1.4 mm) with 10 and 0.07 mm with 30; a tower of five
-  blocks stands. Chaotic outcomes (a drop onto an edge) differ between settings, as they would
-  between runs of a real robot.
+- 240 Hz steps with 20 solver iterations (PyBullet's default is 50): objects woken after a primitive
+  drift a fraction of a millimetre in the next second, a tower of five blocks stands. Chaotic outcomes
+  (a drop onto an edge) differ between settings, as they would between runs of a real robot.
 - No arm, and no physics while the held object travels through free space: it is teleported from
   the lift height to just above the highest surface under the place point (objects resting on it
   travel rigidly with it), so nothing can be swept aside in transit. Physics runs only while lifting
@@ -30,7 +28,7 @@ Speed settings (`PhysicsConfig`) and what they trade, measured in `benchmarks/be
 - Reset rebuilds the world with `resetSimulation` (history-free, so a seed always gives the same
   scene bit for bit) from cached mesh files; objects start resting on the table, so no settling.
 - Cameras use the TinyRenderer (CPU, headless) without shadows, and draw the table analytically
-  (`ive.sim.camera`): rasterising a table-sized box took both views from 4.9 to 11.5 ms of CPU.
+  (`ive.sim.camera`) rather than rasterising a table-sized box, which cost more than the objects.
 
 Exact state (`save_state` / `restore_state`, what makes a resumed run equal an uninterrupted one): the
 state is the layout seed of the last reset and every command since (pick-places, hand placements,
