@@ -96,7 +96,8 @@ def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):
 
 def test_resume_after_kill_minus_nine_loses_and_duplicates_nothing(tmp_path: Path):
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "ive.cli", "explore", "--steps", "14", "--out", str(out), "--no-frames"]
+    total = 40  # long enough that a loaded machine cannot finish it between two polls
+    command = [sys.executable, "-m", "ive.cli", "explore", "--steps", str(total), "--out", str(out), "--no-frames"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -106,15 +107,15 @@ def test_resume_after_kill_minus_nine_loses_and_duplicates_nothing(tmp_path: Pat
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     done = _steps(out)
-    assert 3 <= done < 14, "the run must be killed part-way"
+    assert 3 <= done < total, "the run must be killed part-way"
     result = runner.invoke(app, ["explore", "--resume", str(out)])
     assert result.exit_code == 0, result.output
     with sqlite3.connect(out / "run.sqlite") as db:
         steps = [row[0] for row in db.execute("SELECT step FROM steps ORDER BY step")]
         cycles = [row[0] for row in db.execute("SELECT cycle FROM cycles")]
-    assert steps == list(range(14))
+    assert steps == list(range(total))
     assert len(cycles) == len(set(cycles))
-    assert json.loads((out / "metrics.json").read_text())["interactions"] == 14
+    assert json.loads((out / "metrics.json").read_text())["interactions"] == total
 
 
 def _steps(out: Path) -> int:
