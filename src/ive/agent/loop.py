@@ -245,6 +245,21 @@ class ExplorationLoop:
         self._observation = None
         self._current = None
 
+    def carry_scene(self, graph: SceneGraph, observation: Observation | None = None) -> None:
+        """Carry `graph` into the next cycle as the current scene (a resumed run's last graph), with the
+        robot's view now unless `observation` is given; nothing is described again."""
+        self._observation = observation if observation is not None else self.robot.observe()
+        self._current = graph
+
+    def describe(self, observation: Observation, fallback: SceneGraph | None) -> SceneGraph:
+        """The describer's graph of `observation`; `fallback` (or an empty graph) when it fails. Its model
+        calls wait for `take_calls`."""
+        return self._describe(observation, fallback)
+
+    def take_calls(self) -> list[ModelCall]:
+        """The model calls made since the last take (the describer's and the cycle's), handed over once."""
+        return self._take_calls()
+
     def plan(self, observation: Observation, current: SceneGraph, step: int = 0) -> CyclePlan:
         """Retrieve, propose, verify and replan: decide which skills this cycle executes."""
         if hasattr(self.explorer, "reseed"):

@@ -704,8 +704,7 @@ class LoopSession:
         if not put_world_back(self.world, self.config.seed, episode, last.poses, snapshot and snapshot.world):
             self._inexact(done, "from the recorded poses: no exact state of the world was saved")
         if last.agent_graph:  # the graph the agent carried into its next cycle, and the view of the world now
-            self.loop._current = self._graph(last.agent_graph)
-            self.loop._observation = self.loop.robot.observe()  # with the views a model is shown (image_size)
+            self.loop.carry_scene(self._graph(last.agent_graph))  # the view now, as a model is shown it
         else:
             self.loop.forget_scene()
         self._unfinished = self._unfinished_cycle(cycles, steps, snapshot.agent if snapshot is not None else None)
@@ -987,11 +986,11 @@ class LoopSession:
                 outcome = loop.tools.execute(skill)
                 observation = loop.robot.observe()
             with loop.timings.measure("describe"):
-                after = loop._describe(observation, fallback=before)
+                after = loop.describe(observation, fallback=before)
             with loop.timings.measure("learn"):
                 loop.learn(before, skill, after, outcome.succeeded, outcome.message)
             index = unfinished.step + offset
-            interaction = Interaction(index, skill, before, after, outcome, observation, tuple(loop._take_calls()))
+            interaction = Interaction(index, skill, before, after, outcome, observation, tuple(loop.take_calls()))
             calls = [call_record(c, unfinished.cycle, index) for c in interaction.calls]
             try:
                 self._record(interaction, unfinished.cycle, None, calls, on_progress)
@@ -1004,7 +1003,7 @@ class LoopSession:
                 break
             if offset + 1 < len(unfinished.skills):
                 self._check_limits()  # the rest of the plan is then what the next resume executes
-        loop._observation, loop._current = observation, before
+        loop.carry_scene(before, observation)
         seconds = {k: v - timings.get(k, 0.0) for k, v in loop.timings.seconds.items()}
         self.store.update_cycle(unfinished.cycle, {**unfinished.record, "seconds": seconds})
         self._empty_cycles = 0
