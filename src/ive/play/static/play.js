@@ -432,7 +432,9 @@ async function submit(text) {
     $("outcome").textContent = "";
     return;
   }
-  $("skill-input").value = "";
+  // Clear what was submitted, not what was typed since: the history can show this skill (a poll) before
+  // its answer arrives, and a person may already be typing the next one.
+  if ($("skill-input").value.trim() === text) $("skill-input").value = "";
   if (reply.dropped.length) showErrors([`not executed (an earlier skill failed, or the episode ended): ${reply.dropped.join("; ")}`]);
   follow = true;
   $("follow").checked = true;
