@@ -3,6 +3,7 @@ neutral seeds, and the commands' plain errors. No torch needed."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 import subprocess
@@ -16,6 +17,7 @@ from typer.testing import CliRunner
 
 from ive.downstream import DownstreamError, reserved_seed
 from ive.downstream.cli import downstream_app, export
+from ive.downstream.config import LEARN_MODULES
 from ive.downstream.data import (
     FrameReader,
     action_of,
@@ -28,6 +30,8 @@ from ive.downstream.data import (
 from ive.methods import config_for, explore
 from ive.runs.recorder import episode_seed
 from ive.runs.store import StepRecord
+
+LEARN_INSTALLED = all(importlib.util.find_spec(name) is not None for name in LEARN_MODULES)
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +157,11 @@ def test_bad_input_is_a_plain_error_with_exit_code_2(app, tmp_path):
 
     assert "unknown export format" in error("export", str(tmp_path), "--format", "rlds", "--out", str(tmp_path / "x"))
     assert "no run directory" in error("downstream", "wm", "--out", str(tmp_path / "wm"))
-    assert "not a readable run directory" in error("downstream", "bc", "--train", str(tmp_path), "--out", "bc")
+    if LEARN_INSTALLED:
+        assert "not a readable run directory" in error("downstream", "bc", "--train", str(tmp_path), "--out", "bc")
+    else:  # the missing extra is named first, with its install command, never a traceback
+        assert "pip install 'ive[learn]'" in error("downstream", "bc", "--train", str(tmp_path), "--out", "bc")
+        assert "pip install 'ive[learn]'" in error("downstream", "wm", "--train", str(tmp_path), "--out", "wm")
 
 
 def test_the_method_table_is_the_mean_and_sd_over_seeds():

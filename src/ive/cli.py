@@ -535,6 +535,14 @@ def compare(
     from ive.compare import compare as run_compare
     from ive.runs.config import ConfigError
 
+    if downstream:  # the extra is checked before hours of runs, not after them
+        from ive.downstream import DownstreamError
+        from ive.downstream.config import require
+
+        try:
+            require()
+        except DownstreamError as error:
+            _fail(f"--downstream: {error}")
     try:
         limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, 1_000_000_000)}
         limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}

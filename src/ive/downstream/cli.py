@@ -146,11 +146,13 @@ def wm(
     SSIM, PSNR, token MSE, the copy-the-frame-before baseline, the decoder's ceiling and a skill score."""
     from dataclasses import replace
 
-    from .config import WMConfig
-    from .wm import train_world_models
+    from .config import WMConfig, require
 
     dirs = _train_dirs(train, runs)
     with _errors():
+        require()  # before importing torch: a missing extra is named with its install command
+        from .wm import train_world_models
+
         config = _config(
             WMConfig, tiny, config_file,
             {"budget": budget, "seed": seed, "predictor_steps": predictor_steps, "decoder_steps": decoder_steps,
@@ -185,11 +187,13 @@ def bc(
 ) -> None:
     """Train a goal-conditioned Diffusion Policy (and its goal-free variant) on each explorer's data and test
     them in the simulator: six goal images from one fixed scene, two trials each; achieved tasks without a goal."""
-    from .bc import train_policies
-    from .config import BCConfig
+    from .config import BCConfig, require
 
     dirs = _train_dirs(train, runs)
     with _errors():
+        require()
+        from .bc import train_policies
+
         chosen = tuple(v.strip() for v in variants.split(",") if v.strip()) if variants else None
         config = _config(
             BCConfig, tiny, config_file, {"budget": budget, "seed": seed, "train_steps": steps, "variants": chosen}

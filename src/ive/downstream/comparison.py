@@ -16,7 +16,7 @@ from typing import Any
 
 from ive.runs.recorder import STORE_FILE
 
-from .config import BCConfig, DownstreamError, WMConfig
+from .config import BCConfig, DownstreamError, WMConfig, require
 from .progress import OnStage, silent
 from .report import summary_table
 
@@ -74,6 +74,7 @@ def run_downstream(
     unknown = set(tasks) - {"wm", "bc"}
     if unknown or not tasks:
         raise DownstreamError(f"downstream tasks are 'wm' and 'bc'; got {list(tasks)}")
+    require()  # before importing torch: a missing extra is named with its install command
     dirs = [d for _, _, d in runs]
     order = list(methods) if methods else list(dict.fromkeys(m for m, _, _ in runs))
     files: list[Path] = []

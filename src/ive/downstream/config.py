@@ -34,7 +34,8 @@ def require(*modules: str) -> None:
     """DownstreamError naming the install command when one of `modules` (default: the `learn` extra) is missing."""
     missing = [name for name in (modules or LEARN_MODULES) if importlib.util.find_spec(name) is None]
     if missing:
-        raise DownstreamError(f"this needs {' and '.join(missing)}, which is not installed: {LEARN_INSTALL}")
+        verb = "is" if len(missing) == 1 else "are"
+        raise DownstreamError(f"this needs {' and '.join(missing)}, which {verb} not installed: {LEARN_INSTALL}")
 
 
 # --- seeds ---------------------------------------------------------------------------------------------
