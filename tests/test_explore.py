@@ -96,7 +96,7 @@ def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):
 
 def test_resume_after_kill_minus_nine_loses_and_duplicates_nothing(tmp_path: Path):
     out = tmp_path / "killed"
-    total = 40  # long enough that a loaded machine cannot finish it between two polls
+    total = 120  # seconds of work: a busy test process cannot miss the whole run between two polls
     command = [sys.executable, "-m", "ive.cli", "explore", "--steps", str(total), "--out", str(out), "--no-frames"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
