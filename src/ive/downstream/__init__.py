@@ -18,7 +18,8 @@ from __future__ import annotations
 from importlib import import_module
 from typing import Any
 
-from .config import BCConfig, DownstreamError, EncoderConfig, WMConfig, reserved_seed
+from .bc_config import BCConfig
+from .config import DownstreamError, EncoderConfig, WMConfig, reserved_seed
 from .progress import OnStage, StageProgress
 
 _LAZY = {

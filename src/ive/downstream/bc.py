@@ -32,7 +32,8 @@ import torch.nn.functional as F
 from ive.metrics import state_entropy
 from ive.runs.config import WorldConfig
 
-from .config import BCConfig, DownstreamError, claim_output, require, reserved_seed
+from .bc_config import BCConfig
+from .config import DownstreamError, claim_output, require, reserved_seed
 from .data import (
     ExplorerRun,
     denormalize_actions,

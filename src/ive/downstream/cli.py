@@ -187,7 +187,8 @@ def bc(
 ) -> None:
     """Train a goal-conditioned Diffusion Policy (and its goal-free variant) on each explorer's data and test
     them in the simulator: six goal images from one fixed scene, two trials each; achieved tasks without a goal."""
-    from .config import BCConfig, require
+    from .bc_config import BCConfig
+    from .config import require
 
     dirs = _train_dirs(train, runs)
     with _errors():
@@ -221,8 +222,9 @@ def compare(
 
 def downstream_compare(comparison: Path, tasks: str = "wm,bc", tiny: bool = False, out: Path | None = None) -> None:
     """`ive downstream compare` (and ``ive compare --downstream``): train, test, print the table and the files."""
+    from .bc_config import BCConfig
     from .comparison import compare_downstream
-    from .config import BCConfig, WMConfig
+    from .config import WMConfig
 
     chosen = [t.strip() for t in tasks.split(",") if t.strip()]
     with _errors(), _Stages() as update:

@@ -16,7 +16,8 @@ from typing import Any
 
 from ive.runs.recorder import STORE_FILE
 
-from .config import BCConfig, DownstreamError, WMConfig, require
+from .bc_config import BCConfig
+from .config import DownstreamError, WMConfig, require
 from .progress import OnStage, silent
 from .report import summary_table
 

@@ -270,38 +270,91 @@ class FrameReader:
 
 
 @dataclass
-class NeutralSet:
-    """Transitions no explorer made: `before`/`after` frames (N, H, W, 3) uint8 of `view`, `actions` (N, 5),
-    the evaluation graphs after, and the reserved layout seed of each; `purpose` names the seeds used."""
+class TransitionSet:
+    """Transitions as arrays, for training and testing: `before`/`after` frames (N, H, W, 3) uint8 of `view`,
+    raw `actions` (N, 5), the evaluation graphs after, the layout seed of each, and `sequence` ids.
 
-    purpose: str
+    Rows that share a `sequence` id are consecutive in time, in order (row i's `after` is row i + 1's
+    `before`), which is what open-loop rollouts over several interactions need (`chains`). `moved` says
+    whether the robot held something. `name` says where the set came from (``neutral``, ``structured``,
+    ``ive seed 0``, ...).
+    """
+
+    name: str
     view: str
     before: np.ndarray
     after: np.ndarray
     actions: np.ndarray
     graphs_after: list[str]
     layouts: np.ndarray
+    sequence: np.ndarray
+    moved: np.ndarray
 
     def __len__(self) -> int:
         return len(self.actions)
+
+    def chains(self, length: int) -> np.ndarray:
+        """Start rows i of every run of `length` consecutive rows within one sequence (i .. i + length - 1)."""
+        n = len(self)
+        if length < 1 or n < length:
+            return np.zeros(0, dtype=np.int64)
+        starts = np.arange(n - length + 1)
+        same = self.sequence[starts + length - 1] == self.sequence[starts]
+        return starts[same]
+
+    def subset(self, rows: Sequence[int] | np.ndarray, name: str | None = None) -> TransitionSet:
+        rows = np.asarray(rows, dtype=np.int64)
+        return TransitionSet(
+            name or self.name, self.view, self.before[rows], self.after[rows], self.actions[rows],
+            [self.graphs_after[i] for i in rows], self.layouts[rows], self.sequence[rows], self.moved[rows],
+        )  # fmt: skip
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(path.stem + ".partial.npz")
         np.savez_compressed(
             temporary, before=self.before, after=self.after, actions=self.actions, layouts=self.layouts,
-            graphs_after=np.array(self.graphs_after, dtype=object), meta=np.array([self.purpose, self.view]),
+            sequence=self.sequence, moved=self.moved, graphs_after=np.array(self.graphs_after, dtype=object),
+            meta=np.array([self.name, self.view]),
         )  # fmt: skip
         temporary.replace(path)
 
     @classmethod
-    def load(cls, path: Path) -> NeutralSet:
-        with np.load(path, allow_pickle=True) as data:
-            purpose, view = (str(x) for x in data["meta"])
-            return cls(
-                purpose, view, data["before"], data["after"], data["actions"], [str(g) for g in data["graphs_after"]],
-                data["layouts"],
-            )  # fmt: skip
+    def load(cls, path: Path) -> TransitionSet:
+        try:
+            with np.load(path, allow_pickle=True) as data:
+                name, view = (str(x) for x in data["meta"])
+                return cls(
+                    name, view, data["before"], data["after"], data["actions"], [str(g) for g in data["graphs_after"]],
+                    data["layouts"], data["sequence"], data["moved"],
+                )  # fmt: skip
+        except (OSError, KeyError, ValueError) as error:
+            raise DownstreamError(f"{path} is not a transition set written by ive: {error}") from None
+
+
+NeutralSet = TransitionSet
+"""The older name of a transition set made on reserved layouts."""
+
+
+def run_transition_set(run: ExplorerRun, transitions: Sequence[Transition], view: str = "top") -> TransitionSet:
+    """`transitions` of `run` as a `TransitionSet` (sequences are the run's episodes)."""
+    before, after = run.transition_frames(transitions, view)
+    return TransitionSet(
+        run.label, view, before, after, np.array([t.action for t in transitions], np.float32).reshape(-1, 5),
+        [t.graph_after for t in transitions],
+        np.array([run.episodes[t.episode].seed for t in transitions], dtype=np.uint64),
+        _chain_ids(transitions), np.array([t.picked for t in transitions], dtype=bool),
+    )  # fmt: skip
+
+
+def _chain_ids(transitions: Sequence[Transition]) -> np.ndarray:
+    """A sequence id per transition: a new one wherever a transition does not start where the last one ended."""
+    ids, current = [], -1
+    for i, t in enumerate(transitions):
+        if i == 0 or t.before != transitions[i - 1].after:
+            current += 1
+        ids.append(current)
+    return np.array(ids, dtype=np.int64)
 
 
 def neutral_set(
@@ -314,7 +367,7 @@ def neutral_set(
     view: str = "top",
     on_progress: OnStage = silent,
     stack_probability: float = 0.3,
-) -> NeutralSet:
+) -> TransitionSet:
     """Random object-directed pick-places on `layouts` reserved layouts (`reserved_seed(purpose, seed, i)`).
 
     Each step picks at a uniformly chosen object still on the table and places at another object (with
@@ -348,9 +401,10 @@ def neutral_set(
         env.close()
     if not actions:
         raise DownstreamError(f"the {purpose} set came out empty: no pick-place picked anything")
-    return NeutralSet(
-        purpose, view, np.stack(before), np.stack(after), np.array(actions, np.float32), graphs,
-        np.array(seeds, dtype=np.uint64),
+    layouts_array = np.array(seeds, dtype=np.uint64)
+    return TransitionSet(
+        purpose, view, np.stack(before), np.stack(after), np.array(actions, np.float32), graphs, layouts_array,
+        np.unique(layouts_array, return_inverse=True)[1].astype(np.int64), np.ones(len(actions), dtype=bool),
     )  # fmt: skip
 
 

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import BCConfig
+from .bc_config import BCConfig
 
 ACTION_DIM = 5
 
