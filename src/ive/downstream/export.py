@@ -1,11 +1,28 @@
 """`ive export --format lerobot`: a run directory as a LeRobot v3.0 dataset, written with pyarrow and Pillow/PyAV.
 
-One LeRobot frame per executed interaction: the scene before it (both views), the continuous action
-(pick x, y, place x, y, rotation), the skill as the task, the scene graphs before and after, the success
-flag, and the run's interaction number. Interactions that executed nothing left the scene unchanged, so
-they are left out and the frame after interaction t is still frame t + 1's observation; the view after an
-episode's last interaction is in the run's frames, not the dataset. `fps` is 1: one interaction per second
-of timestamps.
+An episode of N executed interactions is N + 1 LeRobot frames, one per scene it passed through. Frame i < N
+is the scene before interaction i (both views), the action taken there (pick x, y, place x, y, rotation),
+the skill as the task, the scene graphs before and after, the success flag and the run's interaction
+number. Interactions that executed nothing left the scene unchanged, so they are left out and frame i + 1
+shows the scene after interaction i. The final frame N shows the scene after the episode's last executed
+interaction; LeRobot gives every frame an action, and this one's is the no-op of a pick-place robot: pick
+and place both where the cup is, no turn (never executed: the run ended there). It carries
+``next.done`` = True (False on every other frame), ``next.success`` = False (it executed no skill),
+``interaction`` = -1, both graphs equal to the scene's, and the episode's last skill as its task (the scene
+that skill left, where a policy given it should stop). `fps` is 1: one interaction per second of timestamps.
+
+Observations besides the views:
+
+- ``observation.state`` (`STATE_NAMES`): the suction tool, as a pick-place primitive robot knows it. Every
+  primitive ends by releasing, so between interactions the cup is empty, suction off, lifted over the
+  last place point; it starts each episode at rest (`REST_XY`: the middle of the workspace edge nearest
+  the robot). ``cup_x``, ``cup_y``: where it is; ``suction_on``: 0 (always, between primitives);
+  ``last_pick_x``, ``last_pick_y``: where it last picked (`REST_XY` before the first); ``last_pick_held``:
+  whether that pick held an object (its suction seal), 0 before the first. The floating cup has no modelled
+  orientation; the turn is in the action.
+- ``observation.environment_state``: the objects' ground-truth poses (privileged), from the run's logged
+  poses: per object, in sorted name order, position x, y, z (m) and orientation quaternion qx, qy, qz, qw
+  (names ``<object>.<x|y|z|qx|qy|qz|qw>``).
 
 Layout (LeRobot's `lerobot.datasets.utils`, codebase v3.0), everything it reads to load the dataset:
 
@@ -40,6 +57,8 @@ import numpy as np
 from PIL import Image
 
 from ive.runs.recorder import FRAMES_DIR
+from ive.runs.store import PoseRecord
+from ive.world import DEFAULT_WORKSPACE
 
 from .config import DownstreamError, require
 from .data import ACTION_NAMES, VIEWS, ExplorerRun, FrameReader, Transition, load_run
@@ -55,6 +74,15 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 ROBOT_TYPE = "ive_floating_suction"
 FPS = 1
+
+STATE_NAMES = ("cup_x", "cup_y", "suction_on", "last_pick_x", "last_pick_y", "last_pick_held")
+"""`observation.state`: the suction cup's xy (m), its suction, and its last pick point and whether it held."""
+
+REST_XY = (DEFAULT_WORKSPACE.x_min, (DEFAULT_WORKSPACE.y_min + DEFAULT_WORKSPACE.y_max) / 2)
+"""Where the cup waits before an episode's first interaction: the middle of the workspace edge nearest the robot."""
+
+POSE_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw")
+"""Each object's part of `observation.environment_state`: its position (m) and orientation quaternion (x, y, z, w)."""
 
 DEFAULT_FEATURES = {
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
@@ -77,13 +105,55 @@ class ExportResult:
     files: tuple[Path, ...]
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """One LeRobot frame of an episode: the scene `key` shown (a run frame key) and what the row says of it."""
+
+    key: tuple[str, int]
+    action: tuple[float, ...]
+    state: tuple[float, ...]
+    succeeded: bool
+    done: bool
+    graph: str
+    next_graph: str
+    interaction: int
+    skill: str
+
+
+def _episode_frames(transitions: Sequence[Transition]) -> list[_Frame]:
+    """An episode's executed interactions as its frames: one before each, and the final scene after the last."""
+    frames = []
+    state = tool_state(None)
+    for t in transitions:
+        row = (t.before, t.action, state, t.succeeded, False, t.graph_before, t.graph_after, t.step, t.skill)
+        frames.append(_Frame(*row))
+        state = tool_state(t)
+    last = transitions[-1]
+    graph = last.graph_after
+    frames.append(_Frame(last.after, hold_action(state), state, False, True, graph, graph, -1, last.skill))
+    return frames
+
+
+def tool_state(previous: Transition | None) -> tuple[float, ...]:
+    """`observation.state` (`STATE_NAMES`) after the interaction `previous` (None: at rest, an episode's start)."""
+    if previous is None:
+        return (*REST_XY, 0.0, *REST_XY, 0.0)
+    pick_x, pick_y, place_x, place_y, _ = previous.action
+    return (float(place_x), float(place_y), 0.0, float(pick_x), float(pick_y), float(previous.picked))
+
+
+def hold_action(state: tuple[float, ...]) -> tuple[float, ...]:
+    """The no-op of a pick-place robot whose cup is at `state`: pick and place where it is, no turn."""
+    return (state[0], state[1], state[0], state[1], 0.0)
+
+
 def image_key(view: str) -> str:
     return f"observation.images.{view}"
 
 
 def dataset_features(objects: Sequence[str], image_shape: tuple[int, int, int], video: bool) -> dict[str, Any]:
-    """The `features` of info.json: both views, the action, the objects' positions, the flags and graphs."""
-    names = [f"{name}.{axis}" for name in objects for axis in "xyz"]
+    """The `features` of info.json: both views, the action, the tool's state, the objects' poses, flags, graphs."""
+    names = [f"{name}.{part}" for name in objects for part in POSE_NAMES]
     features: dict[str, Any] = {
         image_key(view): {
             "dtype": "video" if video else "image",
@@ -94,6 +164,7 @@ def dataset_features(objects: Sequence[str], image_shape: tuple[int, int, int], 
     }
     features |= {
         "action": {"dtype": "float32", "shape": [len(ACTION_NAMES)], "names": list(ACTION_NAMES)},
+        "observation.state": {"dtype": "float32", "shape": [len(STATE_NAMES)], "names": list(STATE_NAMES)},
         "observation.environment_state": {"dtype": "float32", "shape": [len(names)], "names": names},
         "next.success": {"dtype": "bool", "shape": [1], "names": None},
         "next.done": {"dtype": "bool", "shape": [1], "names": None},
@@ -138,34 +209,38 @@ class _Writer:
         self.out = out
         self.video = video
         self.on_progress = on_progress
-        self.objects = sorted(run.transitions[0].poses_after)
-        self.episodes = _by_episode(run.transitions)
+        self.episodes = {e: _episode_frames(ts) for e, ts in _by_episode(run.transitions).items()}
+        self.poses: dict[tuple[str, int], dict[str, PoseRecord]] = {
+            ("start", e): dict(record.poses) for e, record in run.episodes.items() if record.poses
+        }
+        self.poses |= {t.after: t.poses_after for t in run.transitions if t.poses_after}
+        self.objects: list[str] = []
         self.tasks: dict[str, int] = {}
-        for transitions in self.episodes.values():
-            for t in transitions:
-                self.tasks.setdefault(t.skill, len(self.tasks))
+        for frames in self.episodes.values():
+            for f in frames:
+                self.tasks.setdefault(f.skill, len(self.tasks))
 
     def write(self) -> ExportResult:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        total = len(self.run.transitions)
+        total = sum(len(frames) for frames in self.episodes.values())
         rows: list[dict[str, Any]] = []
         records: list[dict[str, Any]] = []
         episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
         video_frames: dict[str, list[np.ndarray]] = {view: [] for view in VIEWS}
         image_shape: tuple[int, int, int] | None = None
         with FrameReader(self.run) as reader:
-            for new_index, transitions in enumerate(self.episodes.values()):
+            for new_index, frames in enumerate(self.episodes.values()):
                 first = len(rows)
-                images = {view: [reader.frame(t.before, view) for t in transitions] for view in VIEWS}
+                images = {view: [reader.frame(f.key, view) for f in frames] for view in VIEWS}
                 image_shape = image_shape or tuple(images["top"][0].shape)
-                for i, t in enumerate(transitions):
-                    rows.append(self._row(t, new_index, i, first + i, i == len(transitions) - 1, images, reader))
+                for i, f in enumerate(frames):
+                    rows.append(self._row(f, new_index, i, first + i, images, reader))
                     self.on_progress(StageProgress("export", len(rows), total, "frames"))
                 stats = self._episode_stats(rows[first:], images)
                 episode_stats.append(stats)
-                records.append(self._episode_record(new_index, transitions, first, len(rows), stats))
+                records.append(self._episode_record(new_index, frames, first, len(rows), stats))
                 if self.video:
                     for view in VIEWS:
                         video_frames[view].extend(images[view])
@@ -190,41 +265,41 @@ class _Writer:
     # --- rows ------------------------------------------------------------------------------------------
 
     def _row(
-        self,
-        t: Transition,
-        episode: int,
-        frame: int,
-        index: int,
-        last: bool,
-        images: dict[str, list[np.ndarray]],
-        reader: FrameReader,
+        self, f: _Frame, episode: int, frame: int, index: int, images: dict[str, list[np.ndarray]], reader: FrameReader
     ) -> dict[str, Any]:
         row: dict[str, Any] = {}
         if not self.video:
             for view in VIEWS:
                 row[image_key(view)] = {
-                    "bytes": _png_bytes(self.run.run_dir, t.before, view, images[view][frame]),
+                    "bytes": _png_bytes(self.run.run_dir, f.key, view, images[view][frame]),
                     "path": f"frame-{frame:06d}.png",
                 }
         row |= {
-            "action": [float(a) for a in t.action],
-            "observation.environment_state": self._positions_before(t, reader),
-            "next.success": bool(t.succeeded),
-            "next.done": bool(last),
-            "scene_graph": t.graph_before,
-            "next.scene_graph": t.graph_after,
-            "interaction": int(t.step),
+            "action": [float(a) for a in f.action],
+            "observation.state": [float(v) for v in f.state],
+            "observation.environment_state": self._object_poses(f.key, reader),
+            "next.success": bool(f.succeeded),
+            "next.done": bool(f.done),
+            "scene_graph": f.graph,
+            "next.scene_graph": f.next_graph,
+            "interaction": int(f.interaction),
             "timestamp": float(frame / FPS),
             "frame_index": frame,
             "episode_index": episode,
             "index": index,
-            "task_index": self.tasks[t.skill],
+            "task_index": self.tasks[f.skill],
         }
         return row
 
-    def _positions_before(self, t: Transition, reader: FrameReader) -> list[float]:
-        poses = reader.poses_at(t.before)
-        return [float(v) for name in self.objects for v in poses[name].position]
+    def _object_poses(self, key: tuple[str, int], reader: FrameReader) -> list[float]:
+        """The objects' logged poses in frame `key` (an episode's start, or after an interaction), flattened."""
+        poses = self.poses.get(key) or reader.poses_at(key)  # an unexecuted interaction's frame: from the store
+        if not self.objects:
+            self.objects = sorted(poses)
+        missing = [name for name in self.objects if name not in poses]
+        if missing:
+            raise DownstreamError(f"{self.run.run_dir}: frame {key} has no logged pose of {', '.join(missing)}")
+        return [float(v) for name in self.objects for v in (*poses[name].position, *poses[name].orientation)]
 
     # --- stats -----------------------------------------------------------------------------------------
 
@@ -235,18 +310,18 @@ class _Writer:
         for view in VIEWS:
             pixels = np.stack(images[view]).astype(np.float64) / 255.0  # (N, H, W, 3)
             stats[image_key(view)] = image_stats(pixels)
-        for key in ("action", "observation.environment_state"):
+        for key in ("action", "observation.state", "observation.environment_state"):
             stats[key] = vector_stats(np.array([row[key] for row in rows], dtype=np.float64))
         for key in ("next.success", "next.done", "interaction", *DEFAULT_FEATURES):
             stats[key] = vector_stats(np.array([[row[key]] for row in rows], dtype=np.float64))
         return stats
 
     def _episode_record(
-        self, episode: int, transitions: list[Transition], start: int, end: int, stats: dict[str, dict[str, Any]]
+        self, episode: int, frames: list[_Frame], start: int, end: int, stats: dict[str, dict[str, Any]]
     ) -> dict[str, Any]:
         record: dict[str, Any] = {
             "episode_index": episode,
-            "tasks": list(dict.fromkeys(t.skill for t in transitions)),
+            "tasks": list(dict.fromkeys(f.skill for f in frames)),
             "length": end - start,
             "data/chunk_index": 0,
             "data/file_index": 0,
