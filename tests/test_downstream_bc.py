@@ -1,5 +1,7 @@
-"""The goal-conditioned Diffusion Policy: hindsight goals, the test scene's goals, a policy that reproduces what it
-was shown, and a tiny end-to-end training tested in the simulator."""
+"""The policies: hindsight samples that stay inside their chain, translations that move maps and points together,
+learners that reproduce what they were shown for each goal (spatial action maps, the Diffusion Policy), retrieval
+that replays the transition making the asked-for change, and the data built from a real run and from the
+planner's demonstrations."""
 
 from __future__ import annotations
 
@@ -8,54 +10,87 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch", reason="the policy needs the extra 'learn' (torch)")
-pytest.importorskip("diffusers", reason="the policy needs the extra 'learn' (diffusers)")
+torch = pytest.importorskip("torch", reason="the policies need the extra 'learn' (torch)")
+pytest.importorskip("diffusers", reason="the Diffusion Policy needs the extra 'learn' (diffusers)")
 torch.set_num_threads(1)  # one thread is 3-5x faster than two on a shared 2-core machine
 
-from ive.downstream import BCConfig  # noqa: E402
-from ive.downstream.bc import PolicyData, scene_and_goals, train_policies  # noqa: E402
+from ive.downstream.bc import MapData, Retrieval, planner_demos, run_map_data, shift_maps  # noqa: E402
+from ive.downstream.bc_config import BCConfig, DiffusionConfig  # noqa: E402
+from ive.downstream.data import load_run  # noqa: E402
 from ive.downstream.policy import DiffusionPolicy  # noqa: E402
-from ive.methods import config_for, explore  # noqa: E402
+from ive.downstream.spatial import SpatialActionPolicy  # noqa: E402
+from ive.downstream.topdown import TopDownGrid  # noqa: E402
+from ive.methods import config_for, explore, make_world  # noqa: E402
+from ive.runs.recorder import episode_seed  # noqa: E402
 
 
-def test_hindsight_goals_and_action_chunks_stay_inside_their_episode():
-    # two episodes of 3 transitions: views 0-1-2-3 and 4-5-6-7
-    data = PolicyData(
-        views=torch.arange(8, dtype=torch.float32).view(8, 1, 1, 1).expand(8, 3, 2, 2),
-        before=np.array([0, 1, 2, 4, 5, 6]),
-        after=np.array([1, 2, 3, 5, 6, 7]),
-        episode_end=np.array([2, 2, 2, 5, 5, 5]),
-        actions=torch.arange(6, dtype=torch.float32).view(6, 1).expand(6, 5),
-    )
-    current, goal, chunk = data.batch(np.random.default_rng(0), 400, horizon=4, goal_horizon=2)
-    first, reached = current[:, 0, 0, 0], goal[:, 0, 0, 0]
-    assert ((reached - first >= 1) & (reached - first <= 2)).all()  # a goal 1 or 2 interactions ahead
-    assert ((first < 4) == (reached < 4)).all()  # never across episodes
-    starts = chunk[:, 0, 0]
-    assert ((chunk[:, :, 0] >= starts[:, None]) & (chunk[:, :, 0] <= (torch.where(starts < 3, 2, 5))[:, None])).all()
-    assert torch.equal(chunk[starts == 2][:, :, 0], torch.full((int((starts == 2).sum()), 4), 2.0))  # padded
+def _maps_with_square(positions: list[tuple[int, int]], size=(16, 32)) -> torch.Tensor:
+    """One 4-channel map per position: a table with a red 3 x 3 'object' of height 0.3 there."""
+    maps = torch.zeros(len(positions), 4, *size)
+    maps[:, :3] = 0.6
+    for i, (r, c) in enumerate(positions):
+        maps[i, :3, r : r + 3, c : c + 3] = torch.tensor([0.9, 0.2, 0.1]).view(3, 1, 1)
+        maps[i, 3, r : r + 3, c : c + 3] = 0.3
+    return maps
 
 
-def _square(row: int, col: int) -> torch.Tensor:
-    """A 16 x 32 table-coloured view with a red square (an object) at (row, col)."""
-    image = torch.full((3, 16, 32), 0.6)
-    image[:, row : row + 4, col : col + 4] = torch.tensor([0.9, 0.2, 0.1]).view(3, 1, 1)
-    return image
+def test_hindsight_goals_stay_inside_their_chain_and_a_prefix_cuts_chains_at_its_end():
+    # two chains of 3 transitions: scenes 0-1-2-3 and 4-5-6-7
+    data = MapData(
+        maps=torch.zeros(8, 4, 2, 2), before=np.array([0, 1, 2, 4, 5, 6]), after=np.array([1, 2, 3, 5, 6, 7]),
+        chain_end=np.array([2, 2, 2, 5, 5, 5]), actions=np.zeros((6, 5), np.float32), picked=np.ones(6, bool),
+    )  # fmt: skip
+    rows, goals = data.hindsight(np.random.default_rng(0), 500, goal_horizon=2)
+    assert ((goals - rows >= 0) & (goals - rows <= 1)).all()  # a goal 1 or 2 interactions ahead
+    assert ((rows < 3) == (goals < 3)).all()  # never across chains
+    assert set((goals - rows).tolist()) == {0, 1}
+    short = data.prefix(4)
+    assert len(short) == 4 and short.chain_end.tolist() == [2, 2, 2, 3]
+    rows, goals = short.hindsight(np.random.default_rng(1), 200, goal_horizon=3)
+    assert goals.max() <= 3
+
+
+def test_a_translation_moves_the_maps_and_their_points_alike():
+    maps = _maps_with_square([(5, 10)])
+    moved = shift_maps(maps, np.array([[2, -3]]))
+    assert moved[0, 3, 7, 7] == pytest.approx(0.3) and moved[0, 3, 5, 10] == 0.0
+    assert moved.shape == maps.shape
+
+
+def test_spatial_action_maps_reproduce_the_pick_and_place_each_goal_asks_for():
+    """Two scenes, two goals: the object at A must go to B in one, at C to D in the other. The argmax pixels must
+    be the demonstrated ones (the goal is read, not the average taken)."""
+    torch.manual_seed(0)
+    current = _maps_with_square([(2, 4), (10, 20)])
+    goals = _maps_with_square([(10, 24), (3, 5)])
+    pick = torch.tensor([[3, 5], [11, 21]])
+    place = torch.tensor([[11, 25], [4, 6]])
+    policy = SpatialActionPolicy(goal_conditioned=True, width=8)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(150):
+        loss = policy.loss(current, goals, pick, place)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    policy.eval()
+    chosen_pick, chosen_place = policy.act(current, goals)
+    assert torch.equal(chosen_pick, pick) and torch.equal(chosen_place, place)
+    sampled, _ = policy.act(current, goals, torch.Generator().manual_seed(0))
+    assert sampled.shape == (2, 2)
 
 
 @pytest.mark.slow
-def test_a_policy_reproduces_the_action_it_was_shown_for_each_goal():
-    """Two scenes, two goals, two different pick-places: sampling must tell them apart by the images alone
-    (the conditioning works), not return the average or either action at random."""
+def test_the_diffusion_policy_reproduces_the_action_it_was_shown_for_each_goal():
     torch.manual_seed(0)
-    config = BCConfig.tiny(image_size=(16, 32), horizon=2, down_dims=(32, 64), diffusion_steps=20, inference_steps=5)
+    config = DiffusionConfig(horizon=2, down_dims=(32, 64), kernel_size=3, step_embedding=32, features=32,
+                             diffusion_steps=20, inference_steps=5)  # fmt: skip
     policy = DiffusionPolicy(config, goal_conditioned=True)
     g = torch.Generator().manual_seed(0)
-    current = torch.stack([_square(2, 4), _square(10, 20)])
-    goals = torch.stack([_square(10, 24), _square(3, 5)])
+    current = _maps_with_square([(2, 4), (10, 20)])
+    goals = _maps_with_square([(10, 24), (3, 5)])
     actions = torch.tensor([[[-0.6, 0.5, 0.4, -0.3, 0.0]] * 2, [[0.7, -0.4, -0.5, 0.6, 0.0]] * 2])
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
-    for _ in range(1200):
+    for _ in range(1000):
         rows = torch.randint(0, 2, (16,), generator=g)
         loss = policy.loss(current[rows], goals[rows], actions[rows], g)
         optimizer.zero_grad()
@@ -68,42 +103,49 @@ def test_a_policy_reproduces_the_action_it_was_shown_for_each_goal():
     assert sampled.shape == (8, 2, 5) and sampled.abs().max() <= 1
 
 
-def test_the_test_goals_change_the_scene_and_differ_from_each_other():
-    scene = scene_and_goals(config_for("random").world, 0, BCConfig.tiny(goals=3))
-    assert [len(g.skills) for g in scene.goals] == [1, 1, 2]
-    first, second = (skill.split("(")[1].split(",")[0] for skill in scene.goals[2].skills)
-    assert first != second  # two objects moved: not one object moved twice
-    graphs = [g.graph for g in scene.goals]
-    assert len(set(graphs)) == 3 and scene.graph not in graphs
-    assert scene.seed >= 2**32  # a layout no explorer ever saw
-    assert all(g.image.shape == (128, 256, 3) and (g.image != scene.image).any() for g in scene.goals)
+def test_retrieval_replays_the_transition_that_made_the_change_the_goal_asks_for(monkeypatch):
+    scenes = _maps_with_square([(2, 4), (10, 24), (10, 20), (3, 5)])
+    data = MapData(
+        scenes, before=np.array([0, 2]), after=np.array([1, 3]), chain_end=np.array([0, 1]),
+        actions=np.array([[1, 1, 1, 1, 0], [2, 2, 2, 2, 0]], np.float32), picked=np.ones(2, bool),
+    )  # fmt: skip
+    retrieval = Retrieval(data, TopDownGrid((16, 32)), goal_horizon=1)
+    monkeypatch.setattr(retrieval.maps, "now", lambda world: scenes[2:3])
+    monkeypatch.setattr(retrieval.maps, "goal", lambda goal: scenes[3:4])
+    assert retrieval.act(None, object(), 0, np.random.default_rng(0))[0] == 2.0
+    monkeypatch.setattr(retrieval.maps, "now", lambda world: scenes[0:1])
+    monkeypatch.setattr(retrieval.maps, "goal", lambda goal: scenes[1:2])
+    assert retrieval.act(None, object(), 0, np.random.default_rng(0))[0] == 1.0
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> list[Path]:
-    root = tmp_path_factory.mktemp("bc-runs")
-    dirs = []
-    for method in ("random", "ive"):
-        out = root / method
-        explore(config_for(method, steps=24, episode_length=12, seed=4, save_frames=False), out)
-        dirs.append(out)
-    return dirs
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bc-run") / "random"
+    explore(config_for("random", steps=14, episode_length=7, seed=4, save_frames=False), out)
+    return out
 
 
-@pytest.mark.slow
-def test_tiny_policies_train_and_are_tested_in_the_simulator(runs, tmp_path):
-    config = BCConfig.tiny()
-    result = train_policies(runs, tmp_path / "bc", config)
-    assert [row["method"] for row in result.rows] == ["random", "ive"]
-    for row in result.rows:
-        goal, free = row["goal"], row["free"]
-        assert goal["trials"] == config.goals * config.trials and 0 <= goal["successes"] <= goal["trials"]
-        assert len(goal["rollouts"]) == goal["trials"]
-        assert all(1 <= r["actions"] <= config.max_actions for r in goal["rollouts"])
-        assert free["rollouts"] == config.free_rollouts and free["achieved_tasks"] >= 0 and free["entropy"] >= 0
-        assert goal["train_steps"] == free["train_steps"] == config.train_steps
-    assert result.shared["scene"]["goals"] == config.goals
-    assert result.figure.read_bytes()[:4] == b"\x89PNG"
-    assert "goal success" in result.table.read_text()
-    again = train_policies(runs, tmp_path / "bc", config)  # finished trainings are loaded, not redone
-    assert [r["goal"]["successes"] for r in again.rows] == [r["goal"]["successes"] for r in result.rows]
+def test_a_runs_transitions_become_maps_with_their_actions_on_the_grid(run_dir):
+    run = load_run(run_dir)
+    grid = TopDownGrid((32, 64))
+    data = run_map_data(run, len(run.transitions), grid)
+    assert len(data) == len(run.transitions) and data.maps.shape[1:] == (4, 32, 64)
+    assert data.maps.shape[0] == len(run.transitions) + len({t.episode for t in run.transitions})  # distinct scenes
+    pick, place = data.pixels(grid)
+    assert (pick >= 0).all() and (pick[:, 0] < 32).all() and (place[:, 1] < 64).all()
+    ends = {t.episode: i for i, t in enumerate(run.transitions)}
+    assert sorted(set(data.chain_end.tolist())) == sorted(ends.values())  # one chain per episode
+    for i in range(len(data) - 1):
+        if data.chain_end[i] == data.chain_end[i + 1]:
+            assert data.after[i] == data.before[i + 1]
+
+
+def test_the_planners_demonstrations_are_chains_that_hold_something_every_time():
+    world = make_world(config_for("random").world, 0)
+    try:
+        data = planner_demos(world, [episode_seed(0, 0), episode_seed(0, 1)], 7, TopDownGrid((32, 64)), seed=0)
+    finally:
+        world.close()
+    assert len(data) == 7 and data.picked.all()
+    assert (data.chain_end >= np.arange(7)).all()
+    assert BCConfig.tiny().map_size == (32, 64)

@@ -654,33 +654,35 @@ def _comparison_figures(out: Path) -> list[str]:
 
 
 def _downstream_section(out: Path) -> list[str]:
-    """The downstream models' table and figures, when ``ive compare --downstream`` (or ``ive downstream
+    """The downstream protocol's tables and figures, when ``ive compare --downstream`` (or ``ive downstream
     compare``) has written them under ``out/downstream``; nothing otherwise."""
-    from ive.downstream.comparison import SUMMARY_FILE
-    from ive.downstream.report import summary_cells
+    from ive.downstream.report import SUMMARY_FILE
 
     folder = out / "downstream"
     try:
         summary = json.loads((folder / SUMMARY_FILE).read_text())
-        header, rows = summary_cells(summary["wm"], summary["bc"], summary["methods"])
+        tables = [(t["title"], t["note"], t["header"], t["rows"]) for t in summary["tables"]]
+        figures = [folder / name for name in summary.get("figures", [])]
     except FileNotFoundError:
         return []
     except (OSError, ValueError, KeyError, TypeError) as error:
         return ["<h2>Downstream models</h2>", f"<p>{_e(folder / SUMMARY_FILE)} cannot be read: {_e(error)}</p>"]
-    figures = [
-        (folder / "wm" / "wm_predictions.png", "World model: held-out transitions, true and predicted next views"),
-        (folder / "bc" / "bc_goals.png", "Policy: goal images and the scenes reached"),
-    ]
-    return [
+    parts = [
         "<h2>Downstream models</h2>",
-        '<p class="sub">A world model and a goal-conditioned policy trained on each run\'s experience (equal data '
-        'budgets), mean ± sd over seeds. Per run in <a href="downstream/wm/wm_table.md">wm_table.md</a> and '
-        '<a href="downstream/bc/bc_table.md">bc_table.md</a>.</p>',
-        _table(header, rows, [False, False, *([True] * (len(header) - 2))]),
+        '<p class="sub">The paper\'s Tables 1 and 2 from the downstream protocol: policies and a world model trained '
+        "on each run's experience at equal budgets, over explorer and training seeds, beside chance, oracle replay "
+        'and the planner-demonstration control. All of it in <a href="downstream/downstream.md">downstream.md</a>, '
+        "with the goal sets.</p>",
+    ]
+    for title, note, header, rows in tables:
+        parts += [f"<h3>{_e(title)}</h3>", f'<p class="sub">{_e(note)}</p>']
+        parts.append(_table(header, rows, [False, *([True] * (len(header) - 1))]))
+    parts += [
         '<div class="figures">',
-        *(_figure(path, caption, 1180) for path, caption in figures if path.is_file()),
+        *(_figure(path, path.stem.replace("_", " "), 1180) for path in figures if path.is_file()),
         "</div>",
     ]
+    return parts
 
 
 def _comparison_tables(summaries: Sequence[MethodSummary]) -> list[str]:

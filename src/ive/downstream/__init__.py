@@ -3,10 +3,11 @@
 - `export_lerobot(run_dir, out)`: a run as a LeRobot v3.0 dataset (`ive export RUN_DIR --format lerobot`).
 - `train_world_models(run_dirs, out, WMConfig())`: a DINO-WM-style world model per explorer, equal data
   budgets, tested on one neutral held-out set (`ive downstream wm`).
-- `train_policies(run_dirs, out, BCConfig())`: a goal-conditioned Diffusion Policy (and a goal-free one) per
-  explorer, tested in the simulator (`ive downstream bc`).
-- `compare_downstream(comparison_dir)`: both, over every run of an `ive compare` directory, with the table
-  per method (`ive compare --downstream`).
+- `run_protocol(ProtocolConfig(), out)`: the whole protocol (the paper's Tables 1 and 2): explorer runs,
+  test sets fixed first, a world model and the policies per run, budget and training seed, every baseline
+  (`ive downstream run`; `ive downstream wm | bc` on given runs).
+- `compare_downstream(comparison_dir)`: the protocol over every run of an `ive compare` directory
+  (`ive compare --downstream`).
 - `load_run`, `neutral_set`, `reserved_seed`: the data layer (transitions, frames, neutral seeds).
 
 Importing this package imports no torch: the training modules load it when called, and say what to install
@@ -31,11 +32,10 @@ _LAZY = {
     "Transition": "data",
     "train_world_models": "wm",
     "WMResult": "wm",
-    "train_policies": "bc",
-    "BCResult": "bc",
     "compare_downstream": "comparison",
-    "run_downstream": "comparison",
-    "DownstreamComparison": "comparison",
+    "run_protocol": "protocol",
+    "ProtocolConfig": "protocol",
+    "ProtocolResult": "protocol",
 }
 
 __all__ = [

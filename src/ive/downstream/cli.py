@@ -1,5 +1,5 @@
 """The downstream commands: `export` (``ive export RUN_DIR --format lerobot``) and the `downstream_app` Typer app
-(``ive downstream wm | bc | compare``), each a thin layer over one library call, drawn with Rich.
+(``ive downstream run | wm | bc | compare``), each a thin layer over one library call, drawn with Rich.
 
 `ive.cli` registers them (``ive export``, ``ive downstream``); ``ive compare --downstream`` calls
 `downstream_compare`. Bad input is a one-line error and exit code 2; Ctrl-C says how to resume (rerun).
@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -85,16 +86,6 @@ def _train_dirs(train: list[Path] | None, runs: list[Path] | None) -> list[Path]
     return dirs
 
 
-def _config(kind: type, tiny: bool, config_file: Path | None, changes: dict[str, Any]) -> Any:
-    from dataclasses import replace
-
-    from .config import load_config
-
-    base = load_config(kind, config_file) if config_file else (kind.tiny() if tiny else kind())
-    changes = {k: v for k, v in changes.items() if v is not None}
-    return replace(base, **changes) if changes else base
-
-
 TRAIN_HELP = "Run directories (ive explore / ive compare), one model each; --train A B C or repeat --train."
 
 
@@ -121,7 +112,88 @@ def export(
     typer.echo(f'load it: LeRobotDataset("ive/{result.out.name}", root="{result.out}"{backend})')
 
 
-# --- ive downstream wm ------------------------------------------------------------------------------------------
+# --- ive downstream run | wm | bc | compare ------------------------------------------------------------------
+
+METHODS_HELP = "Explorers to run (ive compare names), comma-separated; '' for none (then give --runs or --comparison)."
+
+
+def _protocol_config(tiny: bool, config_file: Path | None, changes: dict[str, Any]) -> Any:
+    from dataclasses import replace
+
+    from .protocol import ProtocolConfig
+
+    if config_file is not None:
+        try:
+            record = json.loads(config_file.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            _fail(f"cannot read {config_file}: {error}")
+        base = ProtocolConfig(**record.get("config", record))
+    else:
+        base = ProtocolConfig.tiny() if tiny else ProtocolConfig()
+    changes = {k: v for k, v in changes.items() if v is not None}
+    return replace(base, **changes) if changes else base
+
+
+def _run(config: Any, out: Path, runs: list[Path] | None = None, comparison: Path | None = None) -> None:
+    from .config import require
+    from .protocol import run_protocol
+
+    with _errors():
+        require()  # before anything runs: a missing extra is named with its install command
+        with _Stages() as update:
+            result = run_protocol(config, out, runs or (), comparison, update)
+    typer.echo((result.out / "downstream.md").read_text())
+    for path in result.files:
+        typer.echo(f"wrote:   {path}")
+    if result.failed:
+        for key, error in result.failed.items():
+            console.print(f"[bold red]failed:[/] {key}: {escape(error.splitlines()[0] if error else '')}")
+        console.print(f"{len(result.failed)} jobs failed; rerun the same command to retry them")
+        raise typer.Exit(code=1)
+
+
+@downstream_app.command("run")
+def run(
+    out: Annotated[Path, typer.Option(help="Output directory (rerun with the same one to resume).")],
+    methods: Annotated[str | None, typer.Option(help=METHODS_HELP)] = None,
+    seeds: Annotated[int | None, typer.Option(help="Explorer seeds 0..N-1.")] = None,
+    train_seeds: Annotated[int | None, typer.Option(help="Training seeds per explorer run and budget.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Interactions per explorer run.")] = None,
+    budget: Annotated[
+        int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
+    ] = None,
+    runs: Annotated[
+        list[Path] | None, typer.Option("--runs", help="More run directories (people's ive play sessions, ...).")
+    ] = None,
+    comparison: Annotated[Path | None, typer.Option(help="Use this comparison's runs instead of running.")] = None,
+    tasks: Annotated[str | None, typer.Option(help="wm, bc or wm,bc.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Processes that run jobs (both cores: 2).")] = None,
+    test_seed: Annotated[int | None, typer.Option(help="Fixes every test set (independent of other seeds).")] = None,
+    control: Annotated[
+        bool | None, typer.Option("--control/--no-control", help="Train on the planner's demonstrations too.")
+    ] = None,
+    tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: every path in a few minutes.")] = False,
+    config_file: Annotated[Path | None, typer.Option("--config", help="A protocol.json (or its config).")] = None,
+) -> None:
+    """The downstream protocol (the paper's Tables 1 and 2): run the explorers, fix the test sets, train a world
+    model and the policies on every run at equal budgets over seeds, test them beside chance, oracle replay and
+    the positive control, and write the tables (OUT/downstream.md) and figures. Resumable."""
+    changes = {
+        "methods": _split(methods) if methods is not None else None, "seeds": seeds, "train_seeds": train_seeds,
+        "steps": steps, "budget": budget, "tasks": _split(tasks) if tasks else None, "workers": workers,
+        "test_seed": test_seed, "control": control,
+    }  # fmt: skip
+    with _errors():
+        config = _protocol_config(tiny, config_file, changes)
+    _run(config, out, runs, comparison)
+
+
+def _dirs_command(task: str, out: Path, train: list[Path] | None, runs: list[Path] | None, tiny: bool,
+                  changes: dict[str, Any]) -> None:  # fmt: skip
+    dirs = _train_dirs(train, runs)
+    with _errors():
+        config = _protocol_config(tiny, None, {"methods": (), "tasks": (task,), **changes})
+    _run(config, out, dirs)
 
 
 @downstream_app.command("wm")
@@ -130,45 +202,16 @@ def wm(
     train: Annotated[list[Path] | None, typer.Option("--train", help=TRAIN_HELP)] = None,
     runs: Annotated[list[Path] | None, typer.Argument(help="More run directories.", show_default=False)] = None,
     tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: trains and tests in about a minute.")] = False,
-    config_file: Annotated[Path | None, typer.Option("--config", help="A WMConfig as JSON (config.json).")] = None,
-    budget: Annotated[int | None, typer.Option(help="Executed transitions per explorer (default: fewest).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seeds the neutral sets, initialisation and batches.")] = None,
-    predictor_steps: Annotated[int | None, typer.Option(help="Predictor training steps.")] = None,
-    decoder_steps: Annotated[int | None, typer.Option(help="Decoder training steps.")] = None,
-    encoder_weights: Annotated[
-        Path | None, typer.Option(help="An encoder.pt to reuse, or with --encoder dinov2 a dinov2_vits14 checkpoint.")
+    budget: Annotated[
+        int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
     ] = None,
-    encoder: Annotated[str | None, typer.Option(help="Encoder kind: patch (pre-trained here) or dinov2.")] = None,
-    lpips_weights: Annotated[Path | None, typer.Option(help="torchvision VGG16 weights, for LPIPS.")] = None,
-    lpips_linear: Annotated[Path | None, typer.Option(help="LPIPS v0.1 linear layers (vgg.pth).")] = None,
+    train_seeds: Annotated[int | None, typer.Option(help="Training seeds per run.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Processes that run jobs.")] = None,
 ) -> None:
-    """Train a DINO-WM-style world model on each explorer's data and test them on one neutral held-out set:
-    SSIM, PSNR, token MSE, the copy-the-frame-before baseline, the decoder's ceiling and a skill score."""
-    from dataclasses import replace
-
-    from .config import WMConfig, require
-
-    dirs = _train_dirs(train, runs)
-    with _errors():
-        require()  # before importing torch: a missing extra is named with its install command
-        from .wm import train_world_models
-
-        config = _config(
-            WMConfig, tiny, config_file,
-            {"budget": budget, "seed": seed, "predictor_steps": predictor_steps, "decoder_steps": decoder_steps,
-             "lpips_weights": _text(lpips_weights), "lpips_linear": _text(lpips_linear)},
-        )  # fmt: skip
-        if encoder is not None or encoder_weights is not None:
-            kind = encoder or config.encoder.kind
-            config = replace(config, encoder=replace(config.encoder, kind=kind, weights=_text(encoder_weights)))
-        with _Stages() as update:
-            result = train_world_models(dirs, out, config, update)
-    typer.echo(result.table.read_text())
-    typer.echo(f"figure:  {result.figure}")
-    typer.echo(f"results: {result.out / 'wm_results.json'}")
-
-
-# --- ive downstream bc ------------------------------------------------------------------------------------------
+    """The world-model half of the protocol on given runs: one shared encoder and decoder, a predictor per run and
+    training seed, tested on the neutral, structured and held-out-behaviour sets beside copying and shuffled
+    actions."""
+    _dirs_command("wm", out, train, runs, tiny, {"budget": budget, "train_seeds": train_seeds, "workers": workers})
 
 
 @downstream_app.command("bc")
@@ -177,36 +220,16 @@ def bc(
     train: Annotated[list[Path] | None, typer.Option("--train", help=TRAIN_HELP)] = None,
     runs: Annotated[list[Path] | None, typer.Argument(help="More run directories.", show_default=False)] = None,
     tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: trains and tests in about a minute.")] = False,
-    config_file: Annotated[Path | None, typer.Option("--config", help="A BCConfig as JSON (config.json).")] = None,
-    budget: Annotated[int | None, typer.Option(help="Executed transitions per explorer (default: fewest).")] = None,
-    seed: Annotated[int | None, typer.Option(help="Seeds the test scene, goals, training, sampling.")] = None,
-    steps: Annotated[int | None, typer.Option(help="Training steps of each policy.")] = None,
-    variants: Annotated[
-        str | None, typer.Option(help="Policies to train: goal (goal-conditioned), free (no goal), or goal,free.")
+    budget: Annotated[
+        int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
     ] = None,
+    train_seeds: Annotated[int | None, typer.Option(help="Training seeds per run.")] = None,
+    workers: Annotated[int | None, typer.Option(help="Processes that run jobs.")] = None,
 ) -> None:
-    """Train a goal-conditioned Diffusion Policy (and its goal-free variant) on each explorer's data and test
-    them in the simulator: six goal images from one fixed scene, two trials each; achieved tasks without a goal."""
-    from .bc_config import BCConfig
-    from .config import require
-
-    dirs = _train_dirs(train, runs)
-    with _errors():
-        require()
-        from .bc import train_policies
-
-        chosen = tuple(v.strip() for v in variants.split(",") if v.strip()) if variants else None
-        config = _config(
-            BCConfig, tiny, config_file, {"budget": budget, "seed": seed, "train_steps": steps, "variants": chosen}
-        )
-        with _Stages() as update:
-            result = train_policies(dirs, out, config, update)
-    typer.echo(result.table.read_text())
-    typer.echo(f"figure:  {result.figure}")
-    typer.echo(f"results: {result.out / 'bc_results.json'}")
-
-
-# --- ive downstream compare -------------------------------------------------------------------------------------
+    """The policy half of the protocol on given runs: spatial action maps, the Diffusion Policy and retrieval,
+    goal-conditioned and goal-free, tested on each run's fixed initial scene and on unseen layouts beside chance,
+    oracle replay and the planner-demonstration control."""
+    _dirs_command("bc", out, train, runs, tiny, {"budget": budget, "train_seeds": train_seeds, "workers": workers})
 
 
 @downstream_app.command("compare")
@@ -216,25 +239,16 @@ def compare(
     tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes.")] = False,
     out: Annotated[Path | None, typer.Option(help="Where to write (default COMPARISON/downstream).")] = None,
 ) -> None:
-    """Train and test both downstream models on every finished run of a comparison; one table per method."""
+    """The protocol on every finished run of a comparison; tables per method."""
     downstream_compare(comparison, tasks, tiny, out)
 
 
 def downstream_compare(comparison: Path, tasks: str = "wm,bc", tiny: bool = False, out: Path | None = None) -> None:
-    """`ive downstream compare` (and ``ive compare --downstream``): train, test, print the table and the files."""
-    from .bc_config import BCConfig
-    from .comparison import compare_downstream
-    from .config import WMConfig
-
-    chosen = [t.strip() for t in tasks.split(",") if t.strip()]
-    with _errors(), _Stages() as update:
-        wm_config = WMConfig.tiny() if tiny else WMConfig()
-        bc_config = BCConfig.tiny() if tiny else BCConfig()
-        result = compare_downstream(comparison, out, chosen, wm_config, bc_config, update)
-    typer.echo(result.table.read_text())
-    for path in result.files:
-        typer.echo(f"wrote:   {path}")
+    """`ive downstream compare` (and ``ive compare --downstream``): the protocol on a comparison's runs."""
+    with _errors():
+        config = _protocol_config(tiny, None, {"methods": (), "tasks": _split(tasks)})
+    _run(config, out or Path(comparison) / "downstream", comparison=Path(comparison))
 
 
-def _text(path: Path | None) -> str | None:
-    return str(path) if path is not None else None
+def _split(text: str) -> tuple[str, ...]:
+    return tuple(t.strip() for t in text.split(",") if t.strip())

@@ -28,7 +28,7 @@ from PIL import Image
 from ive.runs.config import ConfigError, ExploreConfig, WorldConfig
 from ive.runs.recorder import CONFIG_FILE, FRAMES_DIR, STORE_FILE, set_poses
 from ive.runs.store import EpisodeRecord, PoseRecord, RunStore, RunStoreError, StepRecord
-from ive.world import DEFAULT_WORKSPACE, GroundTruth, Workspace
+from ive.world import DEFAULT_WORKSPACE, CameraView, GroundTruth, Workspace
 
 from .config import DownstreamError, reserved_seed
 from .progress import OnStage, StageProgress, silent
@@ -239,6 +239,11 @@ class FrameReader:
         return self._render(key, view)
 
     def _render(self, key: tuple[str, int], view: str) -> np.ndarray:
+        return np.array(self.camera_view(key, view).rgb)
+
+    def camera_view(self, key: tuple[str, int], view: str = "top") -> CameraView:
+        """The whole camera view (RGB, depth, masks, camera model) of the frame named by `key`, rendered from
+        the logged poses (saved PNGs hold no depth)."""
         episode, poses = self._episode_and_poses(key)
         if self._world is None:
             from ive.methods import make_world
@@ -248,7 +253,7 @@ class FrameReader:
             self._world.reset(self.run.episodes[episode].seed)
             self._episode = episode
         set_poses(self._world, poses)
-        return np.array(self._world.observe().view(view).rgb)
+        return self._world.observe().view(view)
 
     def poses_at(self, key: tuple[str, int]) -> dict[str, PoseRecord]:
         """The objects' logged poses in the frame named by `key`."""
@@ -303,10 +308,14 @@ class TransitionSet:
         return starts[same]
 
     def subset(self, rows: Sequence[int] | np.ndarray, name: str | None = None) -> TransitionSet:
+        """The rows `rows`, in that order; a sequence is cut wherever two rows were not consecutive in it."""
         rows = np.asarray(rows, dtype=np.int64)
+        cut = np.ones(len(rows), dtype=bool)
+        if len(rows) > 1:
+            cut[1:] = (rows[1:] != rows[:-1] + 1) | (self.sequence[rows[1:]] != self.sequence[rows[:-1]])
         return TransitionSet(
             name or self.name, self.view, self.before[rows], self.after[rows], self.actions[rows],
-            [self.graphs_after[i] for i in rows], self.layouts[rows], self.sequence[rows], self.moved[rows],
+            [self.graphs_after[i] for i in rows], self.layouts[rows], np.cumsum(cut) - 1, self.moved[rows],
         )  # fmt: skip
 
     def save(self, path: Path) -> None:
@@ -348,13 +357,19 @@ def run_transition_set(run: ExplorerRun, transitions: Sequence[Transition], view
 
 
 def _chain_ids(transitions: Sequence[Transition]) -> np.ndarray:
-    """A sequence id per transition: a new one wherever a transition does not start where the last one ended."""
-    ids, current = [], -1
+    """A sequence id per transition: its episode's (interactions that executed nothing changed nothing, so an
+    episode's executed transitions follow one another)."""
+    return np.unique([t.episode for t in transitions], return_inverse=True)[1].astype(np.int64)
+
+
+def scene_keys(transitions: Sequence[Transition]) -> list[tuple[str, int]]:
+    """The frame key of each transition's scene before, the previous transition's scene after wherever the two are
+    the same scene (within an episode), so that a scene seen twice has one key."""
+    keys = []
     for i, t in enumerate(transitions):
-        if i == 0 or t.before != transitions[i - 1].after:
-            current += 1
-        ids.append(current)
-    return np.array(ids, dtype=np.int64)
+        same = i > 0 and transitions[i - 1].episode == t.episode
+        keys.append(transitions[i - 1].after if same else t.before)
+    return keys
 
 
 def neutral_set(

@@ -1,9 +1,9 @@
 """A small goal-conditioned Diffusion Policy (Chi et al. 2023; `real-stanford/diffusion_policy`), sized for a CPU.
 
 - `ImageEncoder`: a conv net with GroupNorm (Diffusion Policy swaps BatchNorm for GroupNorm), ending in a
-  spatial softmax (keypoint coordinates, what a pick-place needs) and an average pool. With a goal its input
-  is the current top view, the goal image and their difference (9 channels): the change asked for is in
-  plain sight. Without one it sees the current view alone.
+  spatial softmax (keypoint coordinates, what a pick-place needs) and an average pool. Its input is the
+  top-down map (`ive.downstream.topdown`: colour and height); with a goal, the current map, the goal map and
+  their difference (12 channels), so the change asked for is in plain sight. Without one, the map alone.
 - `ConditionalUnet1D`: Diffusion Policy's 1D temporal UNet over the action chunk (FiLM conditioning on the
   image features and the diffusion step's sinusoidal embedding; Conv1d + GroupNorm + Mish blocks).
 - `DiffusionPolicy`: DDPM training (100 steps, squaredcos_cap_v2, epsilon prediction, clipped samples) and
@@ -20,7 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .bc_config import BCConfig
+from .bc_config import DiffusionConfig
+from .topdown import CHANNELS
 
 ACTION_DIM = 5
 
@@ -162,13 +163,13 @@ class ConditionalUnet1D(nn.Module):
 
 
 class DiffusionPolicy(nn.Module):
-    """Top view (and goal image) -> a chunk of `horizon` normalised pick-place actions, by denoising."""
+    """Top-down map (and goal map) -> a chunk of `horizon` normalised pick-place actions, by denoising."""
 
-    def __init__(self, config: BCConfig, goal_conditioned: bool) -> None:
+    def __init__(self, config: DiffusionConfig, goal_conditioned: bool) -> None:
         super().__init__()
         self.config = config
         self.goal_conditioned = goal_conditioned
-        self.encoder = ImageEncoder(9 if goal_conditioned else 3, config.features)
+        self.encoder = ImageEncoder(3 * CHANNELS if goal_conditioned else CHANNELS, config.features)
         self.unet = ConditionalUnet1D(
             ACTION_DIM, config.features, tuple(config.down_dims), config.kernel_size, config.step_embedding
         )
@@ -178,7 +179,9 @@ class DiffusionPolicy(nn.Module):
         if self.goal_conditioned:
             if goal is None:
                 raise ValueError("a goal-conditioned policy needs a goal image")
-            return self.encoder(torch.cat([current, goal, goal - current], dim=1))
+            current = torch.cat([current, goal, goal - current], dim=1)
+        if self.config.pool > 1:
+            current = F.avg_pool2d(current, self.config.pool)
         return self.encoder(current)
 
     def loss(
@@ -204,7 +207,7 @@ class DiffusionPolicy(nn.Module):
         return x.clamp(-1, 1)
 
 
-def schedulers(config: BCConfig):
+def schedulers(config: DiffusionConfig):
     """The DDPM scheduler that trains and the DDIM one that samples, on the same noise schedule."""
     from diffusers import DDIMScheduler, DDPMScheduler
 

@@ -1,20 +1,35 @@
-"""Tables (Markdown) and figures (PNG, drawn on `matplotlib.figure.Figure`, never pyplot) of the downstream results.
+"""The downstream protocol's tables (Markdown, and cells for the HTML report) and figures (PNG, drawn on
+`matplotlib.figure.Figure`, never pyplot), from the jobs' results.
 
-`wm_table` / `bc_table` write one row per explorer run; `summary_table` writes the paper's Tables 1 and 2
-(mean +- sd over seeds, per method) from many; `wm_figure` is a grid of predicted vs true frames and
-`bc_figure` the goal images beside the scenes the policy reached. Knows nothing of torch or training.
+Every policy table carries chance and oracle replay, every rate its pooled count with a Wilson 95% interval and
+its mean +- sd over seeds (explorer seed x training seed), and each method's comparison with ive a Fisher exact
+test on the pooled counts and a sign-flip test on the seed-matched differences. The world-model tables lead
+with token skill and changed-pixel SSIM beside copying the frame before and the shuffled-action control. The
+goal sets are listed, so the tables say which goals they were measured on. Knows nothing of torch or training.
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Mapping, Sequence
+from collections import defaultdict
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from .stats import fisher, mean_sd, paired, wilson
 
-from .data import NeutralSet
+REPORT_FILE = "downstream.md"
+SUMMARY_FILE = "downstream.json"
+CONTROL = "planner demos"
+"""The positive control's row: the learners trained on the ground-truth planner's demonstrations."""
+LEARNER_NAMES = {
+    "spatial": "spatial action maps",
+    "diffusion": "Diffusion Policy",
+    "retrieval": "retrieval (nearest transition)",
+}
+TEST_NAMES = {"fixed": "fixed initial scene", "unseen": "unseen layouts"}
 
 
 def fmt(value: Any, digits: int = 3, sd: Any = None) -> str:
@@ -35,215 +50,512 @@ def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-# --- world model ----------------------------------------------------------------------------------------------
+@dataclass
+class Table:
+    """One table: a title, a note under it, its header and rows of cells."""
 
-WM_HEADER = (
-    "explorer", "transitions (picked)", "SSIM", "copy SSIM", "decoder ceiling SSIM", "PSNR", "copy PSNR",
-    "SSIM changed px (pred / copy / ceiling)", "token MSE (pred / copy)", "skill 1-MSE/MSE_copy", "LPIPS",
-    "train + test s",
-)  # fmt: skip
+    title: str
+    note: str
+    header: list[str]
+    rows: list[list[str]] = field(default_factory=list)
 
-
-def wm_row(row: Mapping[str, Any]) -> list[str]:
-    return [
-        row["label"],
-        f"{row['budget']} ({row['picked']})",
-        fmt(row["pred_ssim"], 3, row.get("pred_ssim_sd")),
-        fmt(row["copy_ssim"]),
-        fmt(row["ceiling_ssim"]),
-        fmt(row["pred_psnr"], 2),
-        fmt(row["copy_psnr"], 2),
-        f"{fmt(row['pred_ssim_changed'])} / {fmt(row['copy_ssim_changed'])} / {fmt(row['ceiling_ssim_changed'])}",
-        f"{fmt(row['pred_token_mse'], 4)} / {fmt(row['copy_token_mse'], 4)}",
-        fmt(row["skill"]),
-        fmt(row["pred_lpips"]),
-        fmt(row["wall_seconds"], 0),
-    ]
+    def markdown(self) -> str:
+        return f"### {self.title}\n\n{self.note}\n\n" + markdown(self.header, self.rows)
 
 
-def wm_table(rows: Sequence[Mapping[str, Any]], shared: Mapping[str, Any], path: Path) -> Path:
-    """The world models' test on the shared held-out set, one row per explorer run."""
-    held = shared.get("heldout", {})
-    note = (
-        f"World model (DINO-WM style), next-frame prediction on {held.get('transitions', '?')} neutral held-out "
-        f"transitions ({held.get('layouts', '?')} unused layouts); {shared.get('budget', '?')} executed transitions "
-        f"per explorer. 'copy' repeats the frame before; the ceiling decodes the true next tokens.\n\n"
+def rate_cell(successes: int, trials: int) -> str:
+    """``k/n (p% [lo-hi])``: the pooled rate with its Wilson 95% interval."""
+    if not trials:
+        return "-"
+    low, high = wilson(successes, trials)
+    return f"{successes}/{trials} ({100 * successes / trials:.1f}% [{100 * low:.0f}-{100 * high:.0f}])"
+
+
+def _mean_cell(values: Sequence[float], digits: int = 1, scale: float = 100.0) -> str:
+    mean, sd, n = mean_sd([v * scale for v in values])
+    if mean is None:
+        return "-"
+    return fmt(mean, digits, sd) + (f" (n={n})" if n else "")
+
+
+# --- gathering ----------------------------------------------------------------------------------------------
+
+
+def _method(explorer: Mapping[str, Any]) -> str:
+    return CONTROL if explorer.get("control") else explorer["method"]
+
+
+def method_order(explorers: Sequence[Mapping[str, Any]]) -> list[str]:
+    order = list(dict.fromkeys(_method(e) for e in explorers if not e.get("control")))
+    return order + ([CONTROL] if any(e.get("control") for e in explorers) else [])
+
+
+def policy_rows(results: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Each policy job's result, flattened: method, seeds, learner, variant, budget, and per test its counts."""
+    rows = []
+    for result in results.values():
+        job = result["job"]
+        if job["task"] != "bc":
+            continue
+        explorer = result["explorer"]
+        row = {
+            "method": _method(explorer), "seed": explorer["seed"], "train_seed": job["train_seed"],
+            "budget": job["budget"], "learner": job["learner"], "variant": job["variant"],
+            "moved": result.get("moved"), "transitions": result.get("transitions"), "free": result.get("free"),
+            "cpu_seconds": result.get("cpu_seconds", 0.0),
+        }  # fmt: skip
+        for test, record in result.get("tests", {}).items():
+            row[test] = record
+        rows.append(row)
+    return rows
+
+
+def _select(rows: Iterable[Mapping[str, Any]], **match: Any) -> list[Mapping[str, Any]]:
+    return [r for r in rows if all(r.get(k) == v for k, v in match.items())]
+
+
+def _pooled(rows: Sequence[Mapping[str, Any]], test: str) -> tuple[int, int]:
+    successes = sum(r[test]["successes"] for r in rows if test in r)
+    trials = sum(r[test]["trials"] for r in rows if test in r)
+    return successes, trials
+
+
+def _rates(rows: Sequence[Mapping[str, Any]], test: str) -> dict[tuple[int, int], float]:
+    return {(r["seed"], r["train_seed"]): r[test]["successes"] / r[test]["trials"] for r in rows if r.get(test)}
+
+
+# --- policy tables ---------------------------------------------------------------------------------------------
+
+
+def policy_tables(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, learners: Sequence[str],
+    baselines: Mapping[str, Mapping[str, Any]], reference: str = "ive",
+) -> list[Table]:  # fmt: skip
+    """Table 1 per learner: goal success on both test kinds, goal-conditioned and goal-free, every baseline."""
+    tables = []
+    for learner in learners:
+        header = ["method", "seeds x training seeds"]
+        for test in ("fixed", "unseen"):
+            header += [f"{TEST_NAMES[test]}: goal-conditioned", "mean ± sd over seeds (%)"]
+            if learner != "retrieval":
+                header.append("goal-free")  # "-" where the learner trains no goal-free variant
+            header.append(f"vs {reference}: Fisher p / seeds ahead, p")
+        table = Table(
+            f"Goal-conditioned success, {LEARNER_NAMES[learner]}, {budget} executed transitions per explorer",
+            "Success: the evaluation graph (default oracle) equals the goal graph within the planner's pick-places "
+            "plus one; the goal is shown as its top view. Pooled k/n over seeds x goals x trials with Wilson 95% "
+            "intervals; mean ± sd of the per-seed rates. Fisher's exact test on the pooled counts against "
+            f"{reference}; then the seed-matched differences ({reference} minus this method): how many seeds "
+            f"{reference} leads, and the exact sign-flip p-value.",
+            header,
+        )
+        for method in methods:
+            goal = _select(rows, method=method, learner=learner, variant="goal", budget=budget)
+            free = _select(rows, method=method, learner=learner, variant="free", budget=budget)
+            ref = _select(rows, method=reference, learner=learner, variant="goal", budget=budget)
+            cells = [method, str(len(goal))]
+            for test in ("fixed", "unseen"):
+                k, n = _pooled(goal, test)
+                cells += [rate_cell(k, n), _mean_cell(list(_rates(goal, test).values()))]
+                if learner != "retrieval":
+                    cells.append(rate_cell(*_pooled(free, test)))
+                cells.append(_comparison(ref, goal, test) if method != reference else "")
+            table.rows.append(cells)
+        for name in ("chance", "oracle replay"):
+            cells = [name + " (no learning)", "-"]
+            for test in ("fixed", "unseen"):
+                k, n = _baseline(baselines, test, name)
+                cells += [rate_cell(k, n), "-"] + (["-"] if learner != "retrieval" else []) + [""]
+            table.rows.append(cells)
+        tables.append(table)
+    return tables
+
+
+def _baseline(baselines: Mapping[str, Mapping[str, Any]], test: str, name: str) -> tuple[int, int]:
+    sets = [v for k, v in baselines.items() if (k.startswith("fixed") if test == "fixed" else k == test)]
+    return sum(s[name]["successes"] for s in sets), sum(s[name]["trials"] for s in sets)
+
+
+def _comparison(reference: Sequence[Mapping[str, Any]], other: Sequence[Mapping[str, Any]], test: str) -> str:
+    k1, n1 = _pooled(reference, test)
+    k2, n2 = _pooled(other, test)
+    if not n1 or not n2:
+        return "-"
+    a, b = _rates(reference, test), _rates(other, test)
+    common = sorted(set(a) & set(b))
+    p = fisher(k1, n1, k2, n2)
+    if not common:
+        return f"{p:.3g}"
+    diff = paired([a[s] for s in common], [b[s] for s in common])
+    sign = f"{diff.p:.3g}" if diff.p is not None else "-"
+    return f"{p:.3g} / {diff.above} of {diff.n}, {sign}"
+
+
+def free_table(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, learners: Sequence[str]
+) -> Table:
+    """Table 1's non-conditional columns: the goal-free policies' achieved tasks and entropy from the fixed scene."""
+    header = ["method"]
+    learners = [learner for learner in learners if learner != "retrieval"]
+    for learner in learners:
+        header += [f"{LEARNER_NAMES[learner]}: # achieved tasks", "entropy (nats)"]
+    table = Table(
+        f"Goal-free policies, {budget} executed transitions per explorer",
+        "Rollouts without a goal from each explorer seed's fixed scene: the distinct evaluation graphs reached "
+        "other than the start ('# of achieved tasks') and the entropy of the graphs visited, mean ± sd over seeds.",
+        header,
     )
-    path.write_text(note + markdown(WM_HEADER, [wm_row(r) for r in rows]))
-    return path
-
-
-def wm_figure(heldout: NeutralSet, predictions: Mapping[str, np.ndarray], examples: Sequence[int], path: Path) -> Path:
-    """Rows of held-out transitions: the frame before, the true frame after, each explorer's decoded prediction.
-    A red box marks where the interaction changed the scene."""
-    from matplotlib.figure import Figure
-
-    columns = 2 + len(predictions)
-    figure = Figure(figsize=(2.6 * columns, 1.5 * max(1, len(examples)) + 0.4), layout="constrained")
-    axes = figure.subplots(max(1, len(examples)), columns, squeeze=False)
-    titles = ["before", "true after", *(f"{label}" for label in predictions)]
-    for r, index in enumerate(examples):
-        box = _changed_box(heldout.before[index], heldout.after[index])
-        images = [heldout.before[index], heldout.after[index], *(p[index] for p in predictions.values())]
-        for c, image in enumerate(images):
-            ax = axes[r][c]
-            ax.imshow(image)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if r == 0:
-                ax.set_title(titles[c], fontsize=8)
-            if box is not None:
-                (r0, c0), (r1, c1) = box
-                ax.add_patch(_rectangle(c0, r0, c1 - c0, r1 - r0))
-    figure.savefig(path, dpi=110)
-    return path
-
-
-def _changed_box(before: np.ndarray, after: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]] | None:
-    changed = np.abs(after.astype(np.int16) - before.astype(np.int16)).max(axis=-1) > 12
-    if not changed.any():
-        return None
-    rows, cols = np.nonzero(changed)
-    return (int(rows.min()), int(cols.min())), (int(rows.max()) + 1, int(cols.max()) + 1)
-
-
-def _rectangle(x: float, y: float, width: float, height: float) -> Any:
-    from matplotlib.patches import Rectangle
-
-    return Rectangle((x - 0.5, y - 0.5), width, height, fill=False, edgecolor="red", linewidth=1.0)
-
-
-# --- policy ---------------------------------------------------------------------------------------------------
-
-BC_HEADER = (
-    "explorer", "transitions", "goal success", "rate", "achieved tasks (no goal)", "entropy (nats)",
-    "train steps", "train + test s",
-)  # fmt: skip
-
-
-def bc_row(row: Mapping[str, Any]) -> list[str]:
-    goal, free = row.get("goal") or {}, row.get("free") or {}
-    successes = goal.get("successes")
-    trials = goal.get("trials")
-    steps = "/".join(str((row.get(v) or {}).get("train_steps", "-")) for v in ("goal", "free") if row.get(v))
-    return [
-        row["label"],
-        str(row["budget"]),
-        f"{successes}/{trials}" if successes is not None else "-",
-        fmt(100 * successes / trials, 1) + "%" if successes is not None and trials else "-",
-        str(free.get("achieved_tasks", "-")),
-        fmt(free.get("entropy")),
-        steps or "-",
-        fmt(row.get("wall_seconds"), 0),
-    ]
-
-
-def bc_table(rows: Sequence[Mapping[str, Any]], shared: Mapping[str, Any], path: Path) -> Path:
-    scene = shared.get("scene", {})
-    note = (
-        f"Diffusion Policy: {scene.get('goals', '?')} goals x {scene.get('trials', '?')} trials from one fixed scene "
-        f"(reserved layout seed {scene.get('seed', '?')}); success when the evaluation graph equals the goal's "
-        f"within {scene.get('max_actions', '?')} pick-places. The goal-free policy: distinct graphs other than the "
-        f"start reached in {scene.get('free_rollouts', '?')} rollouts of {scene.get('free_actions', '?')} "
-        f"pick-places, and the entropy of the graphs visited. {shared.get('budget', '?')} executed transitions per "
-        f"explorer.\n\n"
-    )
-    path.write_text(note + markdown(BC_HEADER, [bc_row(r) for r in rows]))
-    return path
-
-
-def bc_figure(
-    start: np.ndarray, goals: Sequence[Mapping[str, Any]], reached: Mapping[str, Sequence[np.ndarray]], path: Path
-) -> Path:
-    """The start scene, each goal image, and per explorer the scene its policy reached on the goal's first trial."""
-    from matplotlib.figure import Figure
-
-    rows = len(goals)
-    columns = 2 + len(reached)
-    figure = Figure(figsize=(2.6 * columns, 1.5 * max(1, rows) + 0.5), layout="constrained")
-    axes = figure.subplots(max(1, rows), columns, squeeze=False)
-    for r, goal in enumerate(goals):
-        images = [start, goal["image"], *(frames[r] for frames in reached.values())]
-        titles = ["start", "goal", *reached]
-        for c, image in enumerate(images):
-            ax = axes[r][c]
-            ax.imshow(image)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if r == 0:
-                ax.set_title(titles[c], fontsize=8)
-            if c == 1:
-                ax.set_xlabel("\n".join(goal["skills"]), fontsize=5)
-            if c >= 2 and goal.get("success", {}).get(titles[c]) is not None:
-                ok = goal["success"][titles[c]]
-                ax.set_xlabel("reached" if ok else "not reached", fontsize=6, color="green" if ok else "red")
-    figure.savefig(path, dpi=110)
-    return path
-
-
-# --- over seeds -----------------------------------------------------------------------------------------------
-
-
-def mean_sd(values: Sequence[float | None]) -> tuple[float | None, float | None, int]:
-    present = [float(v) for v in values if isinstance(v, int | float) and math.isfinite(v)]
-    if not present:
-        return None, None, 0
-    sd = float(np.std(present, ddof=1)) if len(present) > 1 else None
-    return float(np.mean(present)), sd, len(present)
-
-
-SUMMARY_WM = (
-    ("pred_ssim", "WM SSIM", 3),
-    ("copy_ssim", "copy SSIM", 3),
-    ("ceiling_ssim", "decoder ceiling SSIM", 3),
-    ("pred_ssim_changed", "SSIM changed px", 3),
-    ("copy_ssim_changed", "copy SSIM changed px", 3),
-    ("skill", "skill (1-MSE/MSE_copy)", 3),
-    ("wall_seconds", "WM train + test s", 0),
-)
-SUMMARY_BC = (
-    ("goal_success_rate", "BC success %", 1),
-    ("goal_successes", "BC successes (of trials)", 1),
-    ("achieved_tasks", "achieved tasks (no goal)", 1),
-    ("entropy", "entropy (nats)", 3),
-    ("wall_seconds", "BC train + test s", 0),
-)
-
-
-def flatten_bc(row: Mapping[str, Any]) -> dict[str, Any]:
-    goal, free = row.get("goal") or {}, row.get("free") or {}
-    flat: dict[str, Any] = {"label": row["label"], "method": row["method"], "seed": row["seed"]}
-    if goal:
-        flat["goal_successes"] = goal["successes"]
-        flat["goal_trials"] = goal["trials"]
-        flat["goal_success_rate"] = 100 * goal["successes"] / goal["trials"]
-    if free:
-        flat["achieved_tasks"] = free["achieved_tasks"]
-        flat["entropy"] = free["entropy"]
-    flat["wall_seconds"] = row.get("wall_seconds")
-    return flat
-
-
-def summary_table(
-    wm_rows: Sequence[Mapping[str, Any]], bc_rows: Sequence[Mapping[str, Any]], methods: Sequence[str]
-) -> str:
-    """One row per method: the WM and BC figures as mean +- sd over its seeds (the paper's Tables 1 and 2)."""
-    return markdown(*summary_cells(wm_rows, bc_rows, methods))
-
-
-def summary_cells(
-    wm_rows: Sequence[Mapping[str, Any]], bc_rows: Sequence[Mapping[str, Any]], methods: Sequence[str]
-) -> tuple[list[str], list[list[str]]]:
-    """`summary_table`'s header and rows as cells (for the Markdown table and the HTML report)."""
-    flat_bc = [flatten_bc(r) for r in bc_rows]
-    columns = [(wm_rows, c) for c in SUMMARY_WM if wm_rows] + [(flat_bc, c) for c in SUMMARY_BC if bc_rows]
-    header = ["method", "seeds", *(label for _, (_, label, _) in columns)]
-    body = []
     for method in methods:
-        seeds = sorted({r["seed"] for r in [*wm_rows, *flat_bc] if r["method"] == method})
-        cells = [method, ",".join(map(str, seeds))]
-        for rows, (key, _, digits) in columns:
-            mean, sd, _count = mean_sd([r.get(key) for r in rows if r["method"] == method])
-            cells.append(fmt(mean, digits, sd))
-        body.append(cells)
-    return header, body
+        cells = [method]
+        for learner in learners:
+            free = [r["free"] for r in _select(rows, method=method, learner=learner, variant="free", budget=budget)]
+            free = [f for f in free if f]
+            tasks = mean_sd([f["achieved_tasks"] for f in free])
+            entropy = mean_sd([f["entropy"] for f in free])
+            cells += [fmt(tasks[0], 1, tasks[1]), fmt(entropy[0], 3, entropy[1])]
+        table.rows.append(cells)
+    return table
+
+
+def kind_table(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, learner: str,
+    goal_kinds: Mapping[str, Sequence[str]], coverage: Mapping[str, Mapping[str, Any]],
+) -> Table:  # fmt: skip
+    """Which goals each explorer's policy reaches, by goal kind (both test kinds pooled), beside how many test goal
+    graphs its data contain (coverage): what separates 'the data contain it' from 'a policy learnt it'."""
+    kinds = sorted({k for ks in goal_kinds.values() for k in ks})
+    header = ["method", *(f"{k}" for k in kinds), "test goals in the data (fixed / unseen)"]
+    table = Table(
+        f"Success by goal kind, {LEARNER_NAMES[learner]} (goal-conditioned), and coverage",
+        "Pooled successes / rollouts per goal kind over both test kinds and all seeds. Coverage: the share of "
+        "the test goal graphs that appear as an evaluation graph anywhere in the explorer's budgeted data "
+        "(mean over seeds).",
+        header,
+    )
+    for method in methods:
+        counts: dict[str, list[int]] = defaultdict(lambda: [0, 0])
+        for row in _select(rows, method=method, learner=learner, variant="goal", budget=budget):
+            for test in ("fixed", "unseen"):
+                record = row.get(test)
+                if not record:
+                    continue
+                for goal, _trial, success, _used in record["rollouts"]:
+                    kind = goal_kinds[record["set"]][goal]
+                    counts[kind][0] += int(success)
+                    counts[kind][1] += 1
+        cover = coverage.get(method, {})
+        cells = [method, *(f"{counts[k][0]}/{counts[k][1]}" if counts[k][1] else "-" for k in kinds)]
+        cells.append(f"{fmt(cover.get('fixed'), 2)} / {fmt(cover.get('unseen'), 2)}")
+        table.rows.append(cells)
+    return table
+
+
+def scaling_rows(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], learner: str) -> dict[str, Any]:
+    """Per method and budget: the goal-conditioned rate per test (mean, sd over seeds) and the moved count."""
+    curves: dict[str, Any] = {}
+    for method in methods:
+        points = []
+        for budget in sorted({r["budget"] for r in _select(rows, method=method, learner=learner)}):
+            chosen = _select(rows, method=method, learner=learner, variant="goal", budget=budget)
+            if not chosen:
+                continue
+            point = {"budget": budget, "moved": mean_sd([r["moved"] for r in chosen])[0]}
+            for test in ("fixed", "unseen"):
+                point[test] = mean_sd(list(_rates(chosen, test).values()))[:2]
+            points.append(point)
+        if len(points) > 1:
+            curves[method] = points
+    return curves
+
+
+def scaling_table(curves: Mapping[str, Any], learner: str) -> Table:
+    table = Table(
+        f"Data scaling, {LEARNER_NAMES[learner]} (goal-conditioned)",
+        "Success rate (%, mean ± sd over seeds) at equal executed-transition budgets; 'moved' is the mean number "
+        "of those transitions in which the robot held an object.",
+        ["method", "budget", "moved", "fixed initial scene", "unseen layouts"],
+    )
+    for method, points in curves.items():
+        for p in points:
+            fixed, unseen = p["fixed"], p["unseen"]
+            table.rows.append([
+                method, str(p["budget"]), fmt(p["moved"], 0), fmt(_pct(fixed[0]), 1, _pct(fixed[1])),
+                fmt(_pct(unseen[0]), 1, _pct(unseen[1])),
+            ])  # fmt: skip
+    return table
+
+
+def _pct(value: float | None) -> float | None:
+    return None if value is None else 100 * value
+
+
+def scaling_figure(curves: Mapping[str, Any], title: str, path: Path, keys: Sequence[tuple[str, str]]) -> Path:
+    """One panel per (key, label): each method's mean over seeds against the budget, ± sd as a band."""
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(4.2 * len(keys), 3.2), layout="constrained")
+    axes = figure.subplots(1, len(keys), squeeze=False)[0]
+    for ax, (key, label) in zip(axes, keys, strict=True):
+        for method, points in curves.items():
+            xs = [p["budget"] for p in points]
+            means = [p[key][0] for p in points]
+            sds = [p[key][1] or 0.0 for p in points]
+            if any(m is None for m in means):
+                continue
+            line = ax.plot(xs, means, marker="o", label=method)[0]
+            low = [m - s for m, s in zip(means, sds, strict=True)]
+            high = [m + s for m, s in zip(means, sds, strict=True)]
+            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.2)
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("executed transitions")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    figure.suptitle(title, fontsize=10)
+    figure.savefig(path, dpi=110)
+    return path
+
+
+# --- world-model tables ------------------------------------------------------------------------------------------
+
+
+def wm_rows(results: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for result in results.values():
+        job = result["job"]
+        if job["task"] != "wm":
+            continue
+        explorer = result["explorer"]
+        rows.append({
+            "method": _method(explorer), "seed": explorer["seed"], "train_seed": job["train_seed"],
+            "budget": job["budget"], "moved": result.get("moved"), "tests": result.get("tests", {}),
+            "cpu_seconds": result.get("cpu_seconds", 0.0),
+        })  # fmt: skip
+    return rows
+
+
+WM_COLUMNS = (
+    ("skill", "token skill 1-MSE/MSE_copy", 3),
+    ("shuffled_skill", "shuffled-action skill", 3),
+    ("pred_ssim_changed", "changed-px SSIM", 3),
+    ("copy_ssim_changed", "copy", 3),
+    ("shuffled_ssim_changed", "shuffled", 3),
+    ("ceiling_ssim_changed", "decoder ceiling", 3),
+    ("pred_ssim", "whole-frame SSIM", 3),
+    ("copy_ssim", "copy", 3),
+)
+
+
+def wm_metric(test: Mapping[str, Any], horizon: int, key: str) -> float | None:
+    """A metric of one test set's result at `horizon` (the result's ``horizons`` map, keyed by the step)."""
+    value = test.get("horizons", {}).get(str(horizon), {}).get(key)
+    return float(value) if isinstance(value, int | float) else None
+
+
+def wm_tables(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, sets: Sequence[str],
+    horizons: Sequence[int], reference: str = "ive",
+) -> list[Table]:  # fmt: skip
+    """Table 2 per test set and horizon: each method's metrics as mean ± sd over seeds, the paired difference."""
+    tables = []
+    for name in sets:
+        for horizon in horizons:
+            header = ["method", "n", *(label for _, label, _ in WM_COLUMNS), f"skill vs {reference}: seeds ahead, p"]
+            table = Table(
+                f"World model on the {name} set, {horizon}-step open-loop prediction, {budget} transitions",
+                "Mean ± sd over explorer seeds x training seeds. Token skill: 1 - MSE(prediction) / MSE(copying the "
+                "first frame), on the shared encoder's tokens (positive only if the model beats copying); "
+                "shuffled: the same model given the test set's actions in a shuffled order (how much it uses "
+                "the action); changed-px SSIM: over the pixels the interactions changed, after the shared decoder; "
+                "the decoder ceiling decodes the true tokens.",
+                header,
+            )
+            ref = {(r["seed"], r["train_seed"]): r for r in _select(rows, method=reference, budget=budget)}
+            for method in methods:
+                chosen = [r for r in _select(rows, method=method, budget=budget) if name in r["tests"]]
+                if not chosen:
+                    continue
+                cells = [method, str(len(chosen))]
+                for key, _, digits in WM_COLUMNS:
+                    mean, sd, _ = mean_sd([wm_metric(r["tests"][name], horizon, key) for r in chosen])
+                    cells.append(fmt(mean, digits, sd))
+                cells.append(_wm_paired(ref, chosen, name, horizon) if method != reference else "")
+                table.rows.append(cells)
+            tables.append(table)
+    return tables
+
+
+def _wm_paired(ref: Mapping[tuple[int, int], Mapping[str, Any]], rows: Sequence[Mapping[str, Any]], name: str,
+               horizon: int) -> str:  # fmt: skip
+    pairs = []
+    for r in rows:
+        other = ref.get((r["seed"], r["train_seed"]))
+        if other is None or name not in other["tests"]:
+            continue
+        a, b = wm_metric(other["tests"][name], horizon, "skill"), wm_metric(r["tests"][name], horizon, "skill")
+        if a is not None and b is not None:
+            pairs.append((a, b))
+    if not pairs:
+        return "-"
+    diff = paired([a for a, _ in pairs], [b for _, b in pairs])
+    return f"{fmt(diff.mean, 3)}: {diff.above} of {diff.n}, p {fmt(diff.p, 3)}"
+
+
+def wm_matrix(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, horizon: int = 1) -> Table:
+    """Train-on-A, test-on-B: token skill of each method's models on each method's held-out behaviour."""
+    tested = sorted({n.split(" ", 1)[1] for r in rows for n in r["tests"] if n.startswith("behaviour ")})
+    table = Table(
+        f"World model, trained on A (rows), tested on B's held-out behaviour (columns), {horizon}-step token skill",
+        "Each method's behaviour: a run on layouts no training run saw; mean ± sd over seeds x training seeds.",
+        ["trained on \\ tested on", *tested],
+    )
+    for method in methods:
+        chosen = _select(rows, method=method, budget=budget)
+        if not chosen:
+            continue
+        cells = [method]
+        for other in tested:
+            values = [wm_metric(r["tests"].get(f"behaviour {other}", {}), horizon, "skill") for r in chosen]
+            mean, sd, _ = mean_sd(values)
+            cells.append(fmt(mean, 3, sd))
+        table.rows.append(cells)
+    return table
+
+
+def wm_scaling(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], sets: Sequence[str]) -> dict[str, Any]:
+    curves: dict[str, Any] = {}
+    for method in methods:
+        points = []
+        for budget in sorted({r["budget"] for r in _select(rows, method=method)}):
+            chosen = _select(rows, method=method, budget=budget)
+            point: dict[str, Any] = {"budget": budget, "moved": mean_sd([r["moved"] for r in chosen])[0]}
+            for name in sets:
+                point[name] = mean_sd([wm_metric(r["tests"].get(name, {}), 1, "skill") for r in chosen])[:2]
+            points.append(point)
+        if len(points) > 1:
+            curves[method] = points
+    return curves
+
+
+# --- cost --------------------------------------------------------------------------------------------------------
+
+
+def cost_table(results: Mapping[str, Mapping[str, Any]], seconds: Mapping[str, float]) -> Table:
+    totals: dict[str, list[float]] = defaultdict(lambda: [0, 0.0, 0.0])
+    for result in results.values():
+        job = result["job"]
+        kind = "world model" if job["task"] == "wm" else f"{LEARNER_NAMES[job['learner']]}, {job['variant']}"
+        totals[kind][0] += 1
+        totals[kind][1] += result.get("cpu_seconds", 0.0)
+        totals[kind][2] += result.get("wall_seconds", 0.0)
+    table = Table(
+        "Cost",
+        "CPU seconds of the jobs (each single-threaded), by kind; the stages' wall seconds below. "
+        + ", ".join(f"{k}: {v:.0f} s wall" for k, v in seconds.items()),
+        ["jobs", "count", "CPU s", "CPU s per job", "wall s"],
+    )
+    for kind, (count, cpu, wall) in sorted(totals.items()):
+        table.rows.append([kind, str(int(count)), f"{cpu:.0f}", f"{cpu / max(1, count):.0f}", f"{wall:.0f}"])
+    return table
+
+
+# --- the report -------------------------------------------------------------------------------------------------
+
+
+def coverage(context: Any, explorers: Sequence[Any], budget: int) -> dict[str, dict[str, float]]:
+    """Per method: the mean share (over its seeds) of test goal graphs found in its budgeted data."""
+    from .data import load_run
+
+    found: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for explorer in explorers:
+        if explorer.control:
+            continue
+        run = load_run(Path(explorer.run))
+        graphs = {t.graph_after for t in run.transitions[:budget]} | {t.graph_before for t in run.transitions[:budget]}
+        for test, name in (("fixed", context.fixed_set_name(explorer)), ("unseen", "unseen")):
+            goals = context.goal_set(name).goals
+            found[explorer.method][test].append(sum(g.graph in graphs for g in goals) / max(1, len(goals)))
+    return {m: {t: sum(v) / len(v) for t, v in tests.items()} for m, tests in found.items()}
+
+
+def goal_listing(context: Any, names: Sequence[str]) -> str:
+    lines = ["## The goal sets", ""]
+    for name in names:
+        goal_set = context.goal_set(name)
+        lines.append(f"**{name}** ({len(goal_set.goals)} goals):")
+        lines.append("")
+        for i, goal in enumerate(goal_set.goals):
+            relations = goal.graph.split("Relations:", 1)[-1].strip() or "(none)"
+            lines.append(f"{i}. {goal.spec.kind}: {goal.spec.text()} (layout {goal.layout}) -> {relations}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mapping[str, Mapping[str, Any]],
+                          seconds: Mapping[str, float] | None = None) -> tuple[Path, ...]:  # fmt: skip
+    """``OUT/downstream.md`` (every table and the goal sets), ``OUT/downstream.json`` (the tables as cells, for
+    ``ive report``) and the scaling figures."""
+    from dataclasses import asdict
+
+    out, config, budget = context.out, context.config, context.budget
+    records = [asdict(e) for e in explorers]
+    methods = method_order(records)
+    tables: list[Table] = []
+    files: list[Path] = []
+    figures: list[str] = []
+    if "bc" in config.tasks:
+        baselines = json.loads((context.tests / "baselines.json").read_text())
+        rows = policy_rows(results)
+        learners = list(config.bc.learners)
+        tables += policy_tables(rows, methods, budget, learners, baselines)
+        if config.bc.free_learners and "free" in config.bc.variants:
+            tables.append(free_table(rows, methods, budget, list(config.bc.free_learners)))
+        names = sorted({context.fixed_set_name(e) for e in explorers}) + ["unseen"]
+        kinds = {name: [g.spec.kind for g in context.goal_set(name).goals] for name in names}
+        cover = coverage(context, explorers, budget)
+        for learner in learners:
+            tables.append(kind_table(rows, methods, budget, learner, kinds, cover))
+        main = learners[0]
+        curves = scaling_rows(rows, [m for m in methods if m in config.scaling_methods], main)
+        if curves:
+            tables.append(scaling_table(curves, main))
+            path = scaling_figure(
+                {m: [{**p, "fixed": _scaled(p["fixed"]), "unseen": _scaled(p["unseen"])} for p in pts]
+                 for m, pts in curves.items()},
+                f"Goal success of {LEARNER_NAMES[main]} against the data budget", out / "scaling_bc.png",
+                [("fixed", "success % (fixed scene)"), ("unseen", "success % (unseen layouts)")],
+            )  # fmt: skip
+            files.append(path)
+            figures.append(path.name)
+    if "wm" in config.tasks:
+        rows_wm = wm_rows(results)
+        sets = context.wm_set_names()
+        horizons = [1, config.wm.rollout_horizon]
+        tables += wm_tables(rows_wm, methods, budget, ["neutral", "structured"], horizons)
+        tables.append(wm_matrix(rows_wm, methods, budget))
+        curves_wm = wm_scaling(rows_wm, [m for m in methods if m in config.scaling_methods], ["neutral", "structured"])
+        if curves_wm:
+            path = scaling_figure(
+                curves_wm, "World-model token skill (1 step) against the data budget", out / "scaling_wm.png",
+                [("neutral", "token skill (neutral)"), ("structured", "token skill (structured)")],
+            )  # fmt: skip
+            files.append(path)
+            figures.append(path.name)
+        del sets
+    tables.append(cost_table(results, seconds or {}))
+    text = "# Downstream protocol\n\n" + "\n".join(t.markdown() for t in tables)
+    if "bc" in config.tasks:
+        names = sorted({context.fixed_set_name(e) for e in explorers}) + ["unseen"]
+        text += "\n" + goal_listing(context, names)
+    report = out / REPORT_FILE
+    report.write_text(text)
+    summary = out / SUMMARY_FILE
+    summary.write_text(json.dumps({
+        "budget": budget, "methods": methods, "figures": figures,
+        "tables": [{"title": t.title, "note": t.note, "header": t.header, "rows": t.rows} for t in tables],
+    }, indent=1) + "\n")  # fmt: skip
+    return (report, summary, *files)
+
+
+def _scaled(pair: Sequence[float | None]) -> tuple[float | None, float | None]:
+    return (_pct(pair[0]), _pct(pair[1]))
