@@ -1,5 +1,5 @@
-"""`ive compare --downstream` as a user runs it: the comparison's runs, then a world model and a policy trained
-on each, their table beside the exploration table, and a report that shows both; rerunning resumes."""
+"""`ive compare --downstream` as a user runs it: the comparison's runs, then the downstream protocol on them (its
+tables beside the exploration table, and in the report); rerunning resumes."""
 
 from __future__ import annotations
 
@@ -16,33 +16,27 @@ from ive.cli import app  # noqa: E402
 
 
 @pytest.mark.slow
-def test_compare_with_downstream_trains_on_every_run_and_the_report_shows_it(tmp_path):
+def test_compare_with_downstream_runs_the_protocol_on_every_run_and_the_report_shows_it(tmp_path):
     out = tmp_path / "cmp"
-    command = ["compare", "--methods", "ive,random", "--seeds", "1", "--steps", "12", "--episode-length", "6"]
+    command = ["compare", "--methods", "ive,random", "--seeds", "1", "--steps", "16", "--episode-length", "8"]
     command += ["--workers", "0", "--out", str(out), "--downstream", "--downstream-tiny"]
     first = CliRunner().invoke(app, command)
     assert first.exit_code == 0, first.output
 
     summary = json.loads((out / "downstream" / "downstream.json").read_text())
-    assert summary["methods"] == ["ive", "random"]
-    assert {row["method"] for row in summary["wm"]} == {"ive", "random"}
-    assert {row["method"] for row in summary["bc"]} == {"ive", "random"}
-    table = (out / "downstream" / "table.md").read_text()
-    assert "| ive | 0 |" in table and "| random | 0 |" in table and "WM SSIM" in table
-    assert "WM SSIM" in first.output  # the downstream table is printed after the exploration one
+    assert summary["methods"] == ["ive", "random", "planner demos"]
+    titles = [t["title"] for t in summary["tables"]]
+    assert any(t.startswith("Goal-conditioned success, spatial action maps") for t in titles)
+    assert any(t.startswith("World model on the structured set") for t in titles)
+    assert "oracle replay (no learning)" in first.output  # the downstream tables follow the exploration one
 
     page = (out / "report.html").read_text()
-    assert "Downstream models" in page and "World model: held-out transitions" in page
+    assert "Downstream models" in page and "Goal-conditioned success" in page
 
-    again = CliRunner().invoke(app, command)  # everything is finished: loaded, not retrained
+    jobs = json.loads((out / "downstream" / "results.json").read_text())["jobs"]
+    again = CliRunner().invoke(app, command)  # everything is finished: read back, not retrained
     assert again.exit_code == 0, again.output
-    rerun = json.loads((out / "downstream" / "downstream.json").read_text())
-    for before, after in zip(summary["wm"], rerun["wm"], strict=True):
-        for key in ("pred_ssim", "skill", "predictor_seconds", "decoder_seconds"):
-            assert after[key] == before[key], key
-    for before, after in zip(summary["bc"], rerun["bc"], strict=True):
-        assert after["goal"]["train_seconds"] == before["goal"]["train_seconds"]
-        assert after["goal"]["rollouts"] == before["goal"]["rollouts"]
+    assert json.loads((out / "downstream" / "results.json").read_text())["jobs"] == jobs
 
 
 def test_downstream_compare_on_a_directory_that_is_not_a_comparison_is_a_plain_error(tmp_path):

@@ -164,15 +164,26 @@ def test_bad_input_is_a_plain_error_with_exit_code_2(app, tmp_path):
         assert "pip install 'ive[learn]'" in error("downstream", "wm", "--train", str(tmp_path), "--out", "wm")
 
 
-def test_the_method_table_is_the_mean_and_sd_over_seeds():
-    from ive.downstream.report import summary_table
+def test_the_policy_table_pools_counts_and_spreads_rates_over_seeds():
+    from ive.downstream.report import policy_rows, policy_tables
+    from ive.downstream.stats import fisher
 
-    wm = [{"method": "ive", "seed": s, "pred_ssim": v, "skill": 0.5} for s, v in ((0, 0.80), (1, 0.84))]
-    bc = [{"label": "x", "method": "ive", "seed": 0, "goal": {"successes": 3, "trials": 12}, "free": None}]
-    table = summary_table(wm, bc, ["ive", "random"])
-    ive, random = table.splitlines()[2:4]
-    assert "| ive | 0,1 | 0.820 ± 0.028 |" in ive and "| 25.0 |" in ive
-    assert random.startswith("| random |  | - |")
+    def job(method: str, seed: int, k: int) -> dict:
+        tests = {t: {"set": t, "successes": k, "trials": 10, "rollouts": []} for t in ("fixed", "unseen")}
+        return {"job": {"task": "bc", "train_seed": 0, "budget": 40, "learner": "spatial", "variant": "goal"},
+                "explorer": {"method": method, "seed": seed}, "tests": tests}  # fmt: skip
+
+    results = {
+        f"{m}{s}": job(m, s, k) for m, s, k in (("ive", 0, 6), ("ive", 1, 8), ("random", 0, 1), ("random", 1, 2))
+    }
+    baselines = {"unseen": {n: {"successes": 1, "trials": 30} for n in ("chance", "oracle replay")}}
+    table = policy_tables(policy_rows(results), ["ive", "random"], 40, ["spatial"], baselines)[0]
+    ive, random, chance, _ = table.rows
+    assert ive[2] == "14/20 (70.0% [48-85])" and ive[3] == "70.0 ± 14.1 (n=2)"  # pooled with Wilson; over seeds
+    assert random[2].startswith("3/20 ")
+    # Fisher's p on the pooled counts, then: ive leads on both seeds, and the exact sign-flip p of two pairs
+    assert random[5] == f"{fisher(14, 20, 3, 20):.3g} / 2 of 2, 0.5"
+    assert chance[0].startswith("chance") and chance[6] == "1/30 (3.3% [1-17])"
 
 
 def test_a_downstream_comparison_needs_a_comparison_directory(run_dir):

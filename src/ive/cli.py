@@ -516,8 +516,8 @@ def compare(
         bool,
         typer.Option(
             "--downstream",
-            help="Then train and test a world model and a goal-conditioned policy on every run (extra 'learn'), "
-            "into OUT/downstream; as `ive downstream compare OUT`.",
+            help="Then run the downstream protocol (world models, goal-conditioned policies, baselines) on the runs "
+            "(extra 'learn'), into OUT/downstream; as `ive downstream compare OUT`.",
         ),
     ] = False,
     downstream_tiny: Annotated[

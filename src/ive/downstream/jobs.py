@@ -19,7 +19,7 @@ import numpy as np
 
 from ive.runs.config import WorldConfig
 
-from .config import DownstreamError, reserved_seed
+from .config import DownstreamError
 from .progress import OnStage, StageProgress, silent
 
 _WORLDS: dict[tuple[Any, int], Any] = {}
@@ -361,37 +361,22 @@ def _policy(context: Context, job: Any, explorer: Any) -> dict[str, Any]:
 
 def _world_model(context: Context, job: Any, explorer: Any) -> dict[str, Any]:
     from .data import TransitionSet
-    from .wm import evaluate_world_model, load_codec, train_world_model
+    from .wm import evaluate_world_model, load_codec, split_train_val, train_world_model
 
     config = context.config.wm
     frames = TransitionSet.load(context.data / "frames" / f"{explorer.slug}.npz")
     if len(frames) < job.budget:
         raise DownstreamError(f"{explorer.label}: {len(frames)} transitions prepared, the job needs {job.budget}")
-    train, validation = split_for_validation(frames.subset(range(job.budget)))
+    data = frames.subset(range(job.budget))
+    train, validation = split_train_val(data, config.validation_fraction, config.validation_block, config.data_seed)
     codec = load_codec(context.data / "codec")
     directory = context.out / "checkpoints" / job.key
     predictor, info = train_world_model(train, validation, codec, config, directory, job.train_seed)
-    tests = {}
-    for name in context.wm_set_names():
-        tests[name] = evaluate_world_model(
-            predictor, codec, context.wm_set(name), config, seed=context.config.test_seed
-        )
-    return {"transitions": len(frames.subset(range(job.budget))), "moved": int(frames.moved[: job.budget].sum()),
-            "train": info, "tests": tests}  # fmt: skip
-
-
-def split_for_validation(frames: Any, every: int = 10, block: int = 5) -> tuple[Any, Any]:
-    """Training and validation rows of an explorer's transitions: every `every`-th block of `block` consecutive
-    rows is held out (about 10%), so the validation set spans every layout and part of the run."""
-    rows = np.arange(len(frames))
-    held = (rows // block) % every == every - 1
-    if held.all() or not held.any():
-        held = rows == len(rows) - 1
-    return frames.subset(rows[~held]), frames.subset(rows[held])
-
-
-def validation_seed(config: Any) -> int:
-    return reserved_seed("control", config.test_seed, 0)
+    tests = {
+        name: evaluate_world_model(predictor, codec, context.wm_set(name), config, seed=context.config.test_seed)
+        for name in context.wm_set_names()
+    }
+    return {"transitions": len(data), "moved": int(data.moved.sum()), "train": info, "tests": tests}
 
 
 def job_summary(results: Sequence[dict[str, Any]]) -> dict[str, float]:

@@ -67,7 +67,8 @@ class ProtocolConfig:
         control: train the learners on the planner's own demonstrations too (the positive control).
         tasks: ``wm`` (world model) and ``bc`` (policies).
         workers: processes that run jobs (1: in this process).
-        wm, bc: the models' configs.
+        wm, bc: the models' configs (the world model's neutral test set: 20 reserved layouts x 15 pick-places,
+            fewer than `ive downstream wm`'s own 50, since the protocol tests every model on six more sets).
     """
 
     methods: tuple[str, ...] = DEFAULT_METHODS
@@ -83,11 +84,11 @@ class ProtocolConfig:
     test_seed: int = 0
     behaviour_seed: int = 1000
     behaviour_steps: int = 100
-    structured_layouts: int = 12
+    structured_layouts: int = 20
     control: bool = True
     tasks: tuple[str, ...] = ("wm", "bc")
     workers: int = 2
-    wm: WMConfig = field(default_factory=WMConfig)
+    wm: WMConfig = field(default_factory=lambda: WMConfig(heldout_layouts=20))
     bc: BCConfig = field(default_factory=BCConfig)
 
     def __post_init__(self) -> None:

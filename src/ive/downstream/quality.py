@@ -2,7 +2,8 @@
 
 Images are float tensors (N, 3, H, W) in [0, 1]. `ssim` is pytorch-msssim's (an 11-pixel Gaussian window,
 sigma 1.5, over the valid region); `ssim_map` is the same computation kept per pixel, so SSIM can be averaged
-over the pixels an interaction changed (`changed_mask`), which copying the frame before cannot win. LPIPS
+over the pixels an interaction changed (`changed_mask`), which copying the frame before cannot win;
+`ssim_scores` gives both from one map (the world model's test computes thousands of them). LPIPS
 (Zhang et al. 2018, VGG variant, as DINO-WM reports it) needs weights this package cannot download: a
 torchvision VGG16 state dict and LPIPS's linear layers; without them LPIPS is "n/a: no weights".
 Imports torch; nothing here knows of runs or models.
@@ -66,11 +67,19 @@ def changed_mask(before: torch.Tensor, after: torch.Tensor, threshold: float = 0
 
 def masked_ssim(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, size: int = 11) -> torch.Tensor:
     """Mean SSIM over the masked pixels of each image (N,); NaN where the mask is empty."""
+    return ssim_scores(x, y, mask, size)[1]
+
+
+def ssim_scores(
+    x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, size: int = 11
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whole-frame SSIM (`ssim`) and SSIM over the masked pixels (`masked_ssim`) of each pair, from one SSIM map."""
     local = ssim_map(x, y, size)
     crop = size // 2
     m = mask[:, crop : mask.shape[1] - crop, crop : mask.shape[2] - crop].float()
     total = m.sum(dim=(1, 2))
-    return torch.where(total > 0, (local * m).sum(dim=(1, 2)) / total.clamp(min=1), torch.full_like(total, torch.nan))
+    masked = torch.where(total > 0, (local * m).sum(dim=(1, 2)) / total.clamp(min=1), torch.full_like(total, torch.nan))
+    return local.mean(dim=(1, 2)), masked
 
 
 def psnr(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
