@@ -23,8 +23,8 @@ from ive.downstream.protocol import Job, ProtocolConfig, plan_jobs, run_protocol
 @pytest.fixture(scope="module")
 def protocol(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("protocol") / "out"
-    result = CliRunner().invoke(app, ["downstream", "run", "--tiny", "--out", str(out)])
-    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(app, ["downstream", "run", "--tiny", "--workers", "2", "--out", str(out)])
+    assert result.exit_code == 0, result.output  # two processes: the pool, the codec job first, then the rest
     return out
 
 
@@ -40,6 +40,10 @@ def test_the_tiny_protocol_writes_both_tables_with_every_baseline(protocol):
     assert any(k.startswith("wm-ive") for k in keys) and any(k.startswith("bc-random") for k in keys)
     assert any("retrieval" in k for k in keys) and any(k.startswith("bc-control") for k in keys)
     assert (protocol / "scaling_bc.png").read_bytes()[:4] == b"\x89PNG"
+    page = CliRunner().invoke(app, ["report", str(protocol)])  # ive report on the protocol's directory
+    assert page.exit_code == 0, page.output
+    html = (protocol / "report.html").read_text()
+    assert "Downstream protocol report" in html and "oracle replay (no learning)" in html
     for result in results["jobs"].values():
         assert result["cpu_seconds"] > 0
         for test in result.get("tests", {}).values():
@@ -50,7 +54,7 @@ def test_the_tiny_protocol_writes_both_tables_with_every_baseline(protocol):
 @pytest.mark.slow
 def test_a_rerun_reads_every_finished_job_back(protocol):
     before = json.loads((protocol / "results.json").read_text())
-    again = CliRunner().invoke(app, ["downstream", "run", "--tiny", "--out", str(protocol)])
+    again = CliRunner().invoke(app, ["downstream", "run", "--tiny", "--workers", "1", "--out", str(protocol)])
     assert again.exit_code == 0, again.output
     after = json.loads((protocol / "results.json").read_text())
     assert after["jobs"] == before["jobs"]  # nothing retrained, nothing re-tested

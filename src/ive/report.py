@@ -74,6 +74,8 @@ def write_report(path: Path, runs: bool = False) -> Path:
     path = Path(path)
     if (path / COMPARISON_FILE).is_file():
         page = comparison_page(path, runs=runs)
+    elif (path / "protocol.json").is_file():
+        page = protocol_page(path)
     elif (path / STORE_FILE).is_file():
         try:
             page = run_page(path)
@@ -83,7 +85,8 @@ def write_report(path: Path, runs: bool = False) -> Path:
             raise ReportError(f"{path / STORE_FILE} is damaged: {error}") from None
     else:
         raise ReportError(
-            f"{path} is neither a run directory (no {STORE_FILE}) nor a comparison directory (no {COMPARISON_FILE})"
+            f"{path} is neither a run directory (no {STORE_FILE}), a comparison directory (no {COMPARISON_FILE}) "
+            "nor a downstream protocol's (no protocol.json)"
         )
     target = path / REPORT_FILE
     target.write_text(page, encoding="utf-8")
@@ -653,12 +656,23 @@ def _comparison_figures(out: Path) -> list[str]:
     ]
 
 
-def _downstream_section(out: Path) -> list[str]:
+def protocol_page(out: Path) -> str:
+    """The HTML report of an ``ive downstream run`` directory: its tables and figures, and its runs' metrics."""
+    body = ["<h1>Downstream protocol report</h1>", f'<p class="sub">{_e(out)}</p>']
+    body += _downstream_section(out, folder=out, link="downstream.md")
+    if (out / "runs" / COMPARISON_FILE).is_file():
+        comparison = load_comparison(out / "runs")
+        metrics = load_run_metrics(comparison.run_dirs())
+        body += _comparison_tables(summarize_metrics(comparison.run_dirs(), metrics, comparison.methods))
+    return _page("ive downstream report", body)
+
+
+def _downstream_section(out: Path, folder: Path | None = None, link: str = "downstream/downstream.md") -> list[str]:
     """The downstream protocol's tables and figures, when ``ive compare --downstream`` (or ``ive downstream
-    compare``) has written them under ``out/downstream``; nothing otherwise."""
+    compare``) has written them under ``out/downstream`` (or `folder`); nothing otherwise."""
     from ive.downstream.report import SUMMARY_FILE
 
-    folder = out / "downstream"
+    folder = folder or out / "downstream"
     try:
         summary = json.loads((folder / SUMMARY_FILE).read_text())
         tables = [(t["title"], t["note"], t["header"], t["rows"]) for t in summary["tables"]]
@@ -679,7 +693,7 @@ def _downstream_section(out: Path) -> list[str]:
         parts.append(_table(header, rows, [False, *([True] * (len(header) - 1))]))
     parts += [
         '<div class="figures">',
-        *(_figure(path, path.stem.replace("_", " "), 1180) for path in figures if path.is_file()),
+        *(_figure(path, path.stem.replace("_", " "), 900) for path in figures if path.is_file()),
         "</div>",
     ]
     return parts

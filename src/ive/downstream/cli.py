@@ -188,48 +188,42 @@ def run(
     _run(config, out, runs, comparison)
 
 
-def _dirs_command(task: str, out: Path, train: list[Path] | None, runs: list[Path] | None, tiny: bool,
-                  changes: dict[str, Any]) -> None:  # fmt: skip
-    dirs = _train_dirs(train, runs)
-    with _errors():
-        config = _protocol_config(tiny, None, {"methods": (), "tasks": (task,), **changes})
-    _run(config, out, dirs)
+def _half(task: str, doc: str) -> None:
+    """Register ``ive downstream TASK``: the `task` half of the protocol on given run directories."""
+
+    def command(
+        out: Annotated[Path, typer.Option(help="Output directory (rerun with the same one to resume).")],
+        train: Annotated[list[Path] | None, typer.Option("--train", help=TRAIN_HELP)] = None,
+        runs: Annotated[list[Path] | None, typer.Argument(help="More run directories.", show_default=False)] = None,
+        tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: trains and tests in about a minute.")] = False,
+        budget: Annotated[
+            int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
+        ] = None,
+        train_seeds: Annotated[int | None, typer.Option(help="Training seeds per run.")] = None,
+        workers: Annotated[int | None, typer.Option(help="Processes that run jobs.")] = None,
+    ) -> None:
+        dirs = _train_dirs(train, runs)
+        changes = {"budget": budget, "train_seeds": train_seeds, "workers": workers}
+        with _errors():
+            config = _protocol_config(tiny, None, {"methods": (), "tasks": (task,), **changes})
+        _run(config, out, dirs)
+
+    command.__doc__ = doc
+    downstream_app.command(task)(command)
 
 
-@downstream_app.command("wm")
-def wm(
-    out: Annotated[Path, typer.Option(help="Output directory (rerun with the same one to resume).")],
-    train: Annotated[list[Path] | None, typer.Option("--train", help=TRAIN_HELP)] = None,
-    runs: Annotated[list[Path] | None, typer.Argument(help="More run directories.", show_default=False)] = None,
-    tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: trains and tests in about a minute.")] = False,
-    budget: Annotated[
-        int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
-    ] = None,
-    train_seeds: Annotated[int | None, typer.Option(help="Training seeds per run.")] = None,
-    workers: Annotated[int | None, typer.Option(help="Processes that run jobs.")] = None,
-) -> None:
+_half(
+    "wm",
     """The world-model half of the protocol on given runs: one shared encoder and decoder, a predictor per run and
     training seed, tested on the neutral, structured and held-out-behaviour sets beside copying and shuffled
-    actions."""
-    _dirs_command("wm", out, train, runs, tiny, {"budget": budget, "train_seeds": train_seeds, "workers": workers})
-
-
-@downstream_app.command("bc")
-def bc(
-    out: Annotated[Path, typer.Option(help="Output directory (rerun with the same one to resume).")],
-    train: Annotated[list[Path] | None, typer.Option("--train", help=TRAIN_HELP)] = None,
-    runs: Annotated[list[Path] | None, typer.Argument(help="More run directories.", show_default=False)] = None,
-    tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: trains and tests in about a minute.")] = False,
-    budget: Annotated[
-        int | None, typer.Option(help="Executed transitions per explorer (capped by the fewest).")
-    ] = None,
-    train_seeds: Annotated[int | None, typer.Option(help="Training seeds per run.")] = None,
-    workers: Annotated[int | None, typer.Option(help="Processes that run jobs.")] = None,
-) -> None:
+    actions.""",
+)
+_half(
+    "bc",
     """The policy half of the protocol on given runs: spatial action maps, the Diffusion Policy and retrieval,
     goal-conditioned and goal-free, tested on each run's fixed initial scene and on unseen layouts beside chance,
-    oracle replay and the planner-demonstration control."""
-    _dirs_command("bc", out, train, runs, tiny, {"budget": budget, "train_seeds": train_seeds, "workers": workers})
+    oracle replay and the planner-demonstration control.""",
+)
 
 
 @downstream_app.command("compare")

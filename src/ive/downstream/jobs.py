@@ -213,8 +213,9 @@ class Context:
     # --- stage 3: data ---
 
     def prepare_data(self, on_progress: OnStage = silent) -> list[Any]:
-        """Each run's maps and frames at its largest budget, the control's demonstrations and the world model's
-        shared codec; returns the control's pseudo-explorers."""
+        """Each run's maps and frames at its largest budget and the control's demonstrations; returns the control's
+        pseudo-explorers. (The world model's shared codec is a job of its own, which the policies need not wait
+        for.)"""
         from .bc import planner_demos, run_map_data
         from .data import load_run, run_transition_set
         from .topdown import TopDownGrid
@@ -243,10 +244,6 @@ class Context:
                 demos.save(maps)
             done += 1
             on_progress(StageProgress("data", done, total, "runs"))
-        if "wm" in config.tasks:
-            from .wm import shared_codec
-
-            shared_codec(self.wm_set("pool"), config.wm, self.data / "codec", on_progress)
         on_progress(StageProgress("data", total, total, "runs"))
         return list(self.controls)
 
@@ -297,12 +294,16 @@ def execute(context: Context, job: Any) -> dict[str, Any]:
     """Train and test one model, write its result, and return it (wall and CPU seconds included)."""
     init_worker()
     clock, cpu = time.perf_counter(), time.process_time()
-    explorer = context.explorer(job.explorer)
-    result = _world_model(context, job, explorer) if job.task == "wm" else _policy(context, job, explorer)
-    result = {
-        "job": asdict(job), "key": job.key, "explorer": asdict(explorer), **result,
-        "wall_seconds": time.perf_counter() - clock, "cpu_seconds": time.process_time() - cpu,
-    }  # fmt: skip
+    if job.task == "codec":
+        from .wm import shared_codec
+
+        shared_codec(context.wm_set("pool"), context.config.wm, context.data / "codec")
+        result: dict[str, Any] = {"job": asdict(job), "key": job.key, "explorer": None}
+    else:
+        explorer = context.explorer(job.explorer)
+        result = _world_model(context, job, explorer) if job.task == "wm" else _policy(context, job, explorer)
+        result = {"job": asdict(job), "key": job.key, "explorer": asdict(explorer), **result}
+    result |= {"wall_seconds": time.perf_counter() - clock, "cpu_seconds": time.process_time() - cpu}
     path = result_path(context.out, job)
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(path.name + ".partial")
@@ -377,13 +378,3 @@ def _world_model(context: Context, job: Any, explorer: Any) -> dict[str, Any]:
         for name in context.wm_set_names()
     }
     return {"transitions": len(data), "moved": int(data.moved.sum()), "train": info, "tests": tests}
-
-
-def job_summary(results: Sequence[dict[str, Any]]) -> dict[str, float]:
-    """CPU and wall seconds by job kind."""
-    totals: dict[str, float] = {}
-    for r in results:
-        job = r["job"]
-        kind = job["task"] if job["task"] == "wm" else f"bc {job['learner']} {job['variant']}"
-        totals[kind] = totals.get(kind, 0.0) + r.get("cpu_seconds", 0.0)
-    return totals

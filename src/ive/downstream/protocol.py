@@ -156,6 +156,8 @@ class Job:
 
     @property
     def key(self) -> str:
+        if self.task == "codec":
+            return "codec"
         parts = [self.task, self.explorer, f"b{self.budget}"]
         if self.task == "bc":
             parts += [self.learner, self.variant]
@@ -166,9 +168,15 @@ class Job:
     @property
     def weight(self) -> float:
         """A rough relative cost, for the progress bar's estimate of what is left."""
+        if self.task == "codec":
+            return 4.0
         if self.task == "wm":
             return 1.2
         return {"spatial": 1.0, "diffusion": 1.2, "retrieval": 0.15}[self.learner]
+
+
+CODEC_JOB = Job("codec", "", 0)
+"""The world model's shared encoder and decoder, trained once; every world-model job waits for it."""
 
 
 @dataclass(frozen=True)
@@ -297,6 +305,8 @@ def plan_jobs(config: ProtocolConfig, explorers: Sequence[Explorer], budget: int
                 for t in range(bc.train_seeds(learner, variant, train_seeds)):
                     add(Job("bc", explorer.slug, b, t, learner, variant))
 
+    if "wm" in config.tasks:
+        add(CODEC_JOB)
     for explorer in explorers:
         if "wm" in config.tasks and not explorer.control:
             for t in range(config.train_seeds):
@@ -402,9 +412,17 @@ def run_jobs(
             report()
         return results, failed
     spawn = multiprocessing.get_context("spawn")
+    waiting = [job for job in pending if job.task == "wm" and CODEC_JOB.key not in results]
+    ready = [job for job in pending if job not in waiting]
     with ProcessPoolExecutor(workers, mp_context=spawn, initializer=job_code.init_worker) as pool:
-        running: dict[Future, Job] = {pool.submit(job_code.execute, context, job): job for job in pending}
-        while running:
+        running: dict[Future, Job] = {}
+        while ready or waiting or running:
+            while ready and len(running) < workers:  # a few at a time, so held-back jobs can be queued in order
+                job = ready.pop(0)
+                running[pool.submit(job_code.execute, context, job)] = job
+            if not running:  # only world models left and the codec failed
+                failed.update({job.key: "the shared codec could not be trained" for job in waiting})
+                break
             done, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in done:
                 job = running.pop(future)
@@ -414,6 +432,9 @@ def run_jobs(
                     failed[job.key] = str(error)
                 finished += job.weight
                 report()
+                if job.key == CODEC_JOB.key and job.key in results:
+                    ready = waiting + ready  # the world models go next
+                    waiting = []
     return results, failed
 
 

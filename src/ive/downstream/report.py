@@ -444,7 +444,10 @@ def cost_table(results: Mapping[str, Mapping[str, Any]], seconds: Mapping[str, f
     totals: dict[str, list[float]] = defaultdict(lambda: [0, 0.0, 0.0])
     for result in results.values():
         job = result["job"]
-        kind = "world model" if job["task"] == "wm" else f"{LEARNER_NAMES[job['learner']]}, {job['variant']}"
+        if job["task"] == "codec":
+            kind = "world model's shared codec"
+        else:
+            kind = "world model" if job["task"] == "wm" else f"{LEARNER_NAMES[job['learner']]}, {job['variant']}"
         totals[kind][0] += 1
         totals[kind][1] += result.get("cpu_seconds", 0.0)
         totals[kind][2] += result.get("wall_seconds", 0.0)
