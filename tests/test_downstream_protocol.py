@@ -73,6 +73,24 @@ def test_the_test_sets_do_not_depend_on_which_explorers_join(protocol, tmp_path)
         assert ours == theirs
 
 
+@pytest.mark.slow
+def test_any_run_directory_joins_as_an_explorer_with_its_own_fixed_scene(tmp_path):
+    """A run made elsewhere (a person's `ive play` session is one) joins beside the methods run here: it trains
+    like them and is tested on goals from its own first layout."""
+    from ive.methods import config_for, explore
+    from ive.runs.recorder import episode_seed
+
+    extra = tmp_path / "session"
+    explore(config_for("rule", steps=16, episode_length=8, seed=7, save_frames=False), extra)
+    config = ProtocolConfig.tiny(methods=("random",), tasks=("bc",), control=False, scaling_budgets=())
+    config = replace(config, bc=replace(config.bc, learners=("retrieval",)))
+    result = run_protocol(config, tmp_path / "out", runs=[extra])
+    assert {(e.method, e.seed) for e in result.explorers} == {("random", 0), ("rule", 7)}
+    sets = {r["tests"]["fixed"]["set"] for r in result.results.values() if r["explorer"]["method"] == "rule"}
+    assert sets == {f"fixed layout {episode_seed(7, 0)}"}
+    assert "| rule |" in (tmp_path / "out" / "downstream.md").read_text()
+
+
 def test_jobs_cover_every_explorer_learner_variant_and_budget():
     from ive.downstream.protocol import Explorer
 
