@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -293,8 +294,18 @@ def get(url: str) -> dict:
         return json.loads(answer.read())
 
 
+def page_token(url: str) -> str:
+    """The session token the server wrote into its page (what play.js sends with every POST)."""
+    root = url[: url.index("/", len("http://")) + 1]
+    with urllib.request.urlopen(root, timeout=30) as answer:
+        return re.search(r'<meta name="ive-token" content="([^"]+)">', answer.read().decode()).group(1)
+
+
 def post(url: str, body: object, raw: bytes | None = None) -> dict:
-    request = urllib.request.Request(url, data=raw if raw is not None else json.dumps(body).encode(), method="POST")
+    """POST as the page does: JSON, with the page's token."""
+    headers = {"Content-Type": "application/json", "X-IVE-Token": page_token(url)}
+    data = raw if raw is not None else json.dumps(body).encode()
+    request = urllib.request.Request(url, data=data, headers=headers, method="POST")
     try:
         with urllib.request.urlopen(request, timeout=30) as answer:
             return json.loads(answer.read())

@@ -25,6 +25,15 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=2)
 
 
+def _check_port(port: int) -> None:
+    from .server import check_port
+
+    try:
+        check_port(port)
+    except ValueError as error:
+        _fail(f"--port: {error}")
+
+
 def play(
     mode: Annotated[
         str,
@@ -60,6 +69,7 @@ def play(
     from .server import PlayServer, create_app
     from .session import PlaySession
 
+    _check_port(port)
     try:
         if resume is not None:
             target = resume
@@ -137,6 +147,7 @@ def view(
 
     from .server import PlayServer, create_app
 
+    _check_port(port)
     try:
         app = create_app(run_dir)
         server = PlayServer(app, port)

@@ -16,12 +16,21 @@ read-only and follows the store as it grows (`ive view`):
 
 Bad input is a JSON answer with the parser's messages, never a crash of the server. Nothing is
 fetched from the network: the page's scripts and styles are the package's own files.
+
+Only the page itself may use the server (`PageGuard`, in front of every endpoint): the Host header must
+name the bound address (127.0.0.1:PORT or localhost:PORT), so a DNS-rebinding page reads nothing; an
+Origin header, when sent, must be the page's own; and a POST needs ``Content-Type: application/json``
+and the session's token (``X-IVE-Token``, put in the page it serves), so another page the person has
+open can neither drive nor end the session. A body is read up to `MAX_BODY` bytes, and its JSON must
+be an object of finite numbers of at most `MAX_DIGITS` digits: 403, 413, 415 or 400 with a message.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
+import secrets
 import socket
 import threading
 import time
@@ -29,8 +38,10 @@ from pathlib import Path
 from typing import Any
 
 from starlette.applications import Starlette
+from starlette.datastructures import Headers
+from starlette.middleware import Middleware
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
@@ -49,6 +60,21 @@ STATIC = Path(__file__).resolve().parent / "static"
 MAX_WAIT = 20.0
 """The longest a timeline request waits for news (s)."""
 
+MAX_BODY = 64 * 1024
+"""The largest request body read (bytes); a skill, a click or a finish is a few hundred."""
+
+MAX_DIGITS = 16
+"""The most digits a JSON integer may have: JavaScript's safe integers have 16 at most."""
+
+TOKEN_HEADER = "X-IVE-Token"
+"""The request header that carries the session's token (the page's ``<meta name="ive-token">``)."""
+
+LOOPBACK_NAMES = ("127.0.0.1", "localhost")
+"""The host names the page is served under (the server binds 127.0.0.1 only)."""
+
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+_TOKEN_SLOT = "{ive_token}"
+
 _FRAME_NAME = re.compile(r"^(step\d{5}|episode\d{3}_start)_(top|front)\.png$")
 
 _CSS_COLOURS = {
@@ -56,6 +82,81 @@ _CSS_COLOURS = {
     "purple": "#8c40bf", "pink": "#f28cb3", "white": "#e6e6e6", "black": "#262626", "brown": "#8c5926",
     "cyan": "#26c6d9", "grey": "#8c8c8c", "gray": "#8c8c8c",
 }  # fmt: skip
+
+
+class Refused(Exception):
+    """A request answered with `status` and `message` (JSON ``{"errors": [message]}``), before or while it is read."""
+
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+class PageGuard:
+    """Who may use the server: the page it serves, and nobody else (no other page, no DNS-rebinding one).
+
+    `token` is made at start (``secrets.token_urlsafe``) and written into the page; `serve_on(port)` is
+    called by `PlayServer` once bound, and from then on the Host header must name that port too (before,
+    as under a test client, any port of 127.0.0.1 or localhost passes). `check(method, headers)` raises
+    `Refused`: 403 for a foreign Host or Origin or a missing or wrong token, 413 for an announced body
+    over `MAX_BODY`, 415 for a POST whose body is not ``application/json``.
+    """
+
+    def __init__(self, token: str | None = None) -> None:
+        self.token = token or secrets.token_urlsafe(32)
+        self.port: int | None = None
+
+    def serve_on(self, port: int) -> None:
+        self.port = port
+
+    def check(self, method: str, headers: Headers) -> None:
+        host = headers.get("host", "").strip().lower()
+        if not self._own_host(host):
+            expected = " or ".join(f"{name}:{self.port or 'PORT'}" for name in LOOPBACK_NAMES)
+            raise Refused(403, f"expected the page's own address {expected} in the Host header, got {host!r}")
+        origin = headers.get("origin")
+        if origin is not None and origin.strip().lower() != f"http://{host}":
+            raise Refused(403, f"requests from another page are refused: Origin {origin!r} is not http://{host}")
+        if method in _SAFE_METHODS:
+            return
+        length = headers.get("content-length", "")
+        if _digits(length) and int(length) > MAX_BODY:
+            raise Refused(413, f"expected a body of at most {MAX_BODY} bytes, got one of {length} bytes")
+        media_type = headers.get("content-type", "").split(";")[0].strip().lower()
+        if media_type != "application/json":
+            raise Refused(415, f"expected Content-Type: application/json, got {media_type or 'none'!r}")
+        given = headers.get(TOKEN_HEADER, "")
+        if not secrets.compare_digest(given.encode(), self.token.encode()):
+            what = "no" if not given else "a wrong"
+            raise Refused(403, f"{what} session token in {TOKEN_HEADER}: reload the page this server serves")
+
+    def _own_host(self, host: str) -> bool:
+        name, colon, port = host.rpartition(":")
+        if not colon or name not in LOOPBACK_NAMES or not _digits(port):
+            return False
+        return self.port is None or int(port) == self.port
+
+
+def _digits(text: str) -> bool:
+    return text.isascii() and text.isdigit() and len(text) < 100
+
+
+class GuardMiddleware:
+    """ASGI middleware that answers a request `PageGuard.check` refuses, before any endpoint sees it."""
+
+    def __init__(self, app, guard: PageGuard) -> None:
+        self.app = app
+        self.guard = guard
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] == "http":
+            try:
+                self.guard.check(scope["method"], Headers(scope=scope))
+            except Refused as refused:
+                await _error(refused.status, refused.message)(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
 
 
 class PlayApp:
@@ -225,20 +326,69 @@ def _integer(request: Request, name: str, default: int) -> int:
 
 
 async def _body(request: Request) -> dict[str, Any]:
-    try:
-        body = json.loads(await request.body() or b"{}")
-    except (json.JSONDecodeError, UnicodeDecodeError):
+    """The request's JSON object (``{}`` for an empty body), read up to `MAX_BODY` bytes; raises `Refused`."""
+    data = bytearray()
+    async for chunk in request.stream():
+        data += chunk
+        if len(data) > MAX_BODY:
+            raise Refused(413, f"expected a body of at most {MAX_BODY} bytes; this one is longer")
+    return json_object(bytes(data))
+
+
+def json_object(data: bytes) -> dict[str, Any]:
+    """`data` read as a JSON object of finite numbers with at most `MAX_DIGITS` digits; raises `Refused` (400)."""
+    if not data.strip():
         return {}
-    return body if isinstance(body, dict) else {}
+    try:
+        body = json.loads(data, parse_constant=_no_constant, parse_int=_bounded_int, parse_float=_finite_float)
+    except RecursionError:
+        raise Refused(400, "expected a JSON object, got JSON nested too deeply to read") from None
+    except UnicodeDecodeError:
+        raise Refused(400, "expected a JSON object in UTF-8, got bytes that are not UTF-8") from None
+    except json.JSONDecodeError as error:
+        raise Refused(400, f"expected a JSON object, got a body that is not JSON ({error})") from None
+    if not isinstance(body, dict):
+        raise Refused(400, f'expected a JSON object, e.g. {{"text": ...}}, got {_json_kind(body)}')
+    return body
+
+
+def _json_kind(value: Any) -> str:
+    if value is None or isinstance(value, bool):
+        return json.dumps(value)
+    names = {list: "an array", str: "a string", int: "a number", float: "a number"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _no_constant(name: str) -> float:
+    raise Refused(400, f"expected finite numbers, got {name} (which JSON does not have)")
+
+
+def _bounded_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_DIGITS:
+        raise Refused(400, f"expected numbers of at most {MAX_DIGITS} digits, got one of {len(text.lstrip('-'))}")
+    return int(text)
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise Refused(400, f"expected finite numbers, got {text[:24]!r}, out of range")
+    return value
+
+
+async def _refused(request: Request, refused: Refused) -> Response:
+    return _error(refused.status, refused.message)
 
 
 def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
     """The page's web app over the run in `run_dir`: a person plays through `session`, or (None) the run is
     only watched, finished or still being written."""
     play = PlayApp(run_dir, session)
+    guard = PageGuard()
+    page = (STATIC / "index.html").read_text(encoding="utf-8").replace(_TOKEN_SLOT, guard.token)
 
     def index(request: Request) -> Response:
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-cache"})
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
 
     def info(request: Request) -> Response:
         return JSONResponse(play.info)
@@ -274,10 +424,13 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         observation = play._live_observation()
         view = body.get("view", "top")
         x, y = body.get("x"), body.get("y")
-        if observation is None or view not in observation.views:
+        if not isinstance(view, str) or observation is None or view not in observation.views:
             return _error(404, f"no live view {view!r} to locate a click in")
-        if not all(isinstance(v, int | float) for v in (x, y)):
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (x, y)):
             return _error(400, "expected the click's image point as numbers 'x' and 'y'")
+        height, width = observation.view(view).shape
+        if not (0 <= x <= width and 0 <= y <= height):
+            return _error(400, f"expected the click's image point inside the {width}x{height} view, got ({x:g}, {y:g})")
         try:
             return JSONResponse(locate(observation, view, float(x), float(y), play.workspace))
         except ValueError as error:
@@ -300,8 +453,13 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         Route("/api/finish", finish, methods=["POST"]),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),
     ]
-    app = Starlette(routes=routes)
+    app = Starlette(
+        routes=routes,
+        middleware=[Middleware(GuardMiddleware, guard=guard)],
+        exception_handlers={Refused: _refused},
+    )
     app.state.play = play
+    app.state.guard = guard
     return app
 
 
@@ -314,16 +472,24 @@ async def _in_thread(function, *args):
 # --- serving ----------------------------------------------------------------------------------------------
 
 
+def check_port(port: int) -> None:
+    """Raise ValueError unless `port` is one a server can bind: 0 (any free one) to 65535."""
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ValueError(f"expected a port 0-65535 (0: any free one), got {port!r}")
+
+
 class PlayServer:
     """`app` served on 127.0.0.1:`port` (0: any free port) by uvicorn: `run()` here (Ctrl-C stops it), or
     `start()` in a background thread and `stop()`. The socket is bound at construction, so `url` is known
-    before serving, a port in use fails at once (OSError), and a request made before `run()` serves waits."""
+    before serving, a port in use fails at once (OSError), a port outside 0-65535 is a ValueError, and a
+    request made before `run()` serves waits. The app's `PageGuard`, if it has one, learns the port."""
 
     host = "127.0.0.1"
 
     def __init__(self, app: Starlette, port: int = 0) -> None:
         import uvicorn
 
+        check_port(port)
         self.app = app
         self.socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -334,6 +500,9 @@ class PlayServer:
             self.socket.close()
             raise
         self.port = self.socket.getsockname()[1]
+        guard = getattr(app.state, "guard", None)
+        if guard is not None:
+            guard.serve_on(self.port)
         config = uvicorn.Config(app, log_level="warning", lifespan="off", timeout_graceful_shutdown=2)
         play = getattr(app.state, "play", None)
 

@@ -14,6 +14,9 @@ window.ivePlay = ivePlay;
 const $ = (id) => document.getElementById(id);
 const SVG = "http://www.w3.org/2000/svg";
 const VIEWS = ["top", "front"];
+// The session's token, written into the page by the server: every POST carries it (X-IVE-Token), so no
+// other page the person has open can issue skills or finish the session.
+const TOKEN = document.querySelector('meta[name="ive-token"]')?.content || "";
 
 let info = null;
 let positions = [];
@@ -43,7 +46,7 @@ async function getJSON(url) {
 async function postJSON(url, body) {
   const response = await fetch(url, {
     method: "POST",
-    headers: { "Content-Type": "application/json" },
+    headers: { "Content-Type": "application/json", "X-IVE-Token": TOKEN },
     body: JSON.stringify(body),
   });
   let data = {};
