@@ -195,7 +195,7 @@ def explore(
     with exit code 1. A run that reaches --max-calls or --max-cost stops after that interaction with
     exit code 0, saying so; continue it with --resume DIR and a higher limit.
     """
-    from ive.methods import RunError, check_config, config_for, method_name, parse_method
+    from ive.methods import DiskFullError, RunError, check_config, config_for, method_name, parse_method
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
     from ive.methods.loop import MAX_CALLS_LIMIT, unenforced_limits
@@ -266,6 +266,9 @@ def explore(
                 result = run_explore(config, target, update)
     except (ConfigError, RunStoreError, ValueError) as error:
         _fail(str(error))
+    except DiskFullError as error:  # one line: what is stored and how to go on
+        console.print(f"[bold red]error:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
+        raise typer.Exit(code=1) from None
     except (RunError, ModelError) as error:
         console.print(f"[bold red]run stopped:[/] {escape(str(error))}", highlight=False, soft_wrap=True)
         counts = _failure_counts(target)

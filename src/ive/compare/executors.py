@@ -130,7 +130,14 @@ def run_ray(jobs: Sequence[Job], workers: int, address: str | None, tracker: Tra
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if address is None:
             options["num_cpus"] = max(1, workers)
-        ray.init(address=address, **options)
+        try:
+            ray.init(address=address, **options)
+        except ConnectionError as error:  # no cluster answers there
+            where = f"at {address!r}" if address else "locally"
+            raise CompareError(
+                f"no Ray cluster answers {where} ({error}): start one with `ray start --head`, give the address of "
+                "a running one, or leave out --ray-address to run Ray in this process"
+            ) from None
     try:
         updates = Queue()
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_job)

@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from ive.methods.evaluate import SAMPLED_STATES
+from ive.methods.run import check_out
+from ive.runs.config import ConfigError
 
 from .aggregate import COMPARISON_FILE, ComparisonResult, summarize_runs
 from .executors import Tracker, run_local, run_ray
@@ -21,6 +23,7 @@ from .jobs import (
     PENDING,
     SKIPPED,
     TOKEN_FILE,
+    CompareError,
     JobResult,
     JobUpdate,
     OnJobUpdate,
@@ -67,12 +70,20 @@ def compare(
     directories taken as they are beside the methods' jobs (people's sessions of `ive play`, say;
     `given_run`), evaluated under every oracle like the rest.
     """
-    out = Path(out)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise CompareError(f"--workers must be 0 (every job in this process) or more, got {workers!r}")
+    try:
+        out = check_out(out)
+    except ConfigError as error:
+        raise CompareError(str(error)) from None
     given = [given_run(path) for path in runs]
     jobs = plan_jobs(methods, seeds, steps, preset, out, save_frames, episode_length, options, rl_pretrain_steps)
     if oracles:
         jobs = [replace(job, evaluate=empowerment_states) for job in jobs]
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise CompareError(f"cannot create the comparison directory {out}: {error.strerror or error}") from None
     all_methods = list(dict.fromkeys([*methods, *(method for method, _, _ in given)]))
     header = {
         "methods": all_methods,

@@ -35,7 +35,7 @@ from .registry import (
     parse_method,
     register_method,
 )
-from .run import ExploreResult, RunError, check_config, explore, resume
+from .run import DiskFullError, ExploreResult, RunError, check_config, explore, resume
 from .worlds import WorldKind, check_world, make_world, register_world, world_kinds
 
 load_plugins()
@@ -49,6 +49,7 @@ __all__ = [
     "MethodError",
     "RunContext",
     "RunError",
+    "DiskFullError",
     "Session",
     "WorldKind",
     "build_loop",

@@ -45,7 +45,8 @@ def load_plugins() -> list[str]:
             continue
         try:
             importlib.import_module(module)
-        except Exception as error:  # a broken plugin must say which it is, and leave the rest of ive working
+        except (Exception, KeyboardInterrupt) as error:  # a broken plugin (one that raises even KeyboardInterrupt
+            # as it imports) must say which it is, and leave the rest of ive working
             _failed[module] = (
                 f"the plugin {module!r} named by {source} failed to import: {type(error).__name__}: {error}"
             )

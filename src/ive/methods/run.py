@@ -13,8 +13,11 @@ method's business; this module only wires.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
-from collections.abc import Mapping
+import sqlite3
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -40,6 +43,15 @@ class RunError(RuntimeError):
     """A run that cannot go on (e.g. the agent never produced anything executable)."""
 
 
+class DiskFullError(RunError):
+    """The disk (or the process's file-size limit) refused a write: what was stored is whole, and the run
+    continues with `resume` once there is room."""
+
+
+_DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT}
+_SQLITE_WRITE_REFUSED = {sqlite3.SQLITE_FULL, getattr(sqlite3, "SQLITE_IOERR_WRITE", 778)}
+
+
 VIRTUAL_FILESYSTEMS = (Path("/proc"), Path("/sys"))
 """Kernel filesystems no run directory belongs on."""
 
@@ -51,6 +63,18 @@ def check_out(out: Path | str) -> Path:
     if not str(out).strip():
         raise ConfigError("--out must name a directory, got ''")
     out = Path(out).expanduser()
+    try:
+        return _checked_out(out)
+    except OSError as error:  # a name longer than the filesystem allows, a loop of links, ...
+        raise ConfigError(f"--out {_short(out)} cannot be a directory: {error.strerror or error}") from None
+
+
+def _short(path: Path, most: int = 80) -> str:
+    text = str(path)
+    return text if len(text) <= most else f"{text[: most // 2]}...{text[-most // 2 :]} ({len(text)} characters)"
+
+
+def _checked_out(out: Path) -> Path:
     resolved = out.resolve()
     for root in VIRTUAL_FILESYSTEMS:
         if resolved == root or root in resolved.parents:
@@ -99,6 +123,14 @@ def check_config(config: ExploreConfig, given: frozenset[str] = frozenset()) -> 
     check = getattr(config.agent, "check", None)
     if callable(check):
         check(given)
+    names = getattr(config.agent, "tools", None)
+    if "tools" not in given and names:
+        from ive.tools import tool_box
+
+        try:
+            tool_box(names)  # a plugin's tool that cannot be built fails here, before anything is created
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
 
 
 def check_models(config: ExploreConfig, given: frozenset[str] = frozenset()) -> None:
@@ -204,8 +236,46 @@ def resume(
     check_config(config, given)
     check_models(config, given)
     with RunLock(out), RunStore.open(out / STORE_FILE) as store:
+        check_recorded_config(out, store)
         _record_limits(out, store, config)
         return _run(config, out, store, on_progress, True, robot, tools, models)
+
+
+def check_recorded_config(out: Path, store: RunStore) -> None:
+    """ConfigError naming every field where ``out/config.json`` differs from the store's own record of the run's
+    config: the store is authoritative (it is written with the run, in its transactions), so a resumed run is
+    the run it was and never another one under its name. Stores written before the record was kept pass."""
+    recorded = store.config
+    if not recorded:
+        return
+    try:
+        theirs = ExploreConfig.from_dict(recorded).to_dict()
+    except ConfigError as error:
+        raise ConfigError(f"{store.path}: its record of the run's config does not read ({error})") from None
+    ours = ExploreConfig.load(out / CONFIG_FILE).to_dict()
+    differences = _differences(theirs, ours)
+    if differences:
+        shown = "; ".join(differences[:4]) + (f"; and {len(differences) - 4} more" if len(differences) > 4 else "")
+        raise ConfigError(
+            f"{out / CONFIG_FILE} is not the config this run ran with ({shown}): restore it (the run's own "
+            f"record is in {STORE_FILE}), or start a new run in another directory"
+        )
+
+
+def _differences(run: Any, file: Any, path: str = "") -> list[str]:
+    """``field: RUN in the run, FILE in config.json`` for each leaf where the two records differ."""
+    if isinstance(run, dict) and isinstance(file, dict):
+        out = []
+        for key in sorted(set(run) | set(file), key=str):
+            where = f"{path}.{key}" if path else str(key)
+            if key not in file:
+                out.append(f"{where}: {run[key]!r} in the run, missing in config.json")
+            elif key not in run:
+                out.append(f"{where}: not in the run, {file[key]!r} in config.json")
+            else:
+                out += _differences(run[key], file[key], where)
+        return out
+    return [] if run == file else [f"{path}: {run!r} in the run, {file!r} in config.json"]
 
 
 def resumed_config(out: Path, limits: Mapping[str, Any] | None = None) -> ExploreConfig:
@@ -242,6 +312,32 @@ def _record_limits(out: Path, store: RunStore, config: ExploreConfig) -> None:
     store.set_meta("limit_changes", [*earlier, entry])
 
 
+@contextlib.contextmanager
+def _disk_full_stops(out: Path, store: RunStore) -> Iterator[None]:
+    """A write the disk refuses (no space, a quota, the file-size limit) stops the run as a `DiskFullError` that
+    says what is stored; each interaction is one transaction, and its frames are written before it, so a
+    refused write loses nothing that was stored and `resume` repeats only the interaction it cut."""
+    try:
+        yield
+    except OSError as error:
+        if error.errno not in _DISK_FULL_ERRNOS:
+            raise
+        raise DiskFullError(_disk_full(out, store, error.strerror or str(error))) from None
+    except sqlite3.OperationalError as error:
+        # SQLite says SQLITE_FULL for a full disk, and a write I/O error where the file-size limit refused it
+        if getattr(error, "sqlite_errorcode", None) not in _SQLITE_WRITE_REFUSED and "full" not in str(error):
+            raise
+        raise DiskFullError(_disk_full(out, store, str(error))) from None
+
+
+def _disk_full(out: Path, store: RunStore, reason: str) -> str:
+    try:
+        stored = f"{store.count_steps()} interactions stored"
+    except sqlite3.Error:
+        stored = "the interactions before this one are stored"
+    return f"disk full ({reason}): {stored}; make room, then resume with: ive explore --resume {out}"
+
+
 def _created(path: Path) -> RunStore:
     try:
         return RunStore.create(path)
@@ -261,15 +357,17 @@ def _run(
 ) -> ExploreResult:
     world = robot if robot is not None else make_world(config.world, config.seed)
     try:
-        recorder = Recorder(config, out, store, world)
-        context = RunContext(config, out, store, world, recorder, tools, models)
-        with method_for(config.agent).session(context) as session:
-            if resuming:
-                session.restore()
-            session.run(on_progress)
+        with _disk_full_stops(out, store):
+            recorder = Recorder(config, out, store, world)
+            context = RunContext(config, out, store, world, recorder, tools, models)
+            with method_for(config.agent).session(context) as session:
+                if resuming:
+                    session.restore()
+                session.run(on_progress)
     finally:
         if robot is None:
             world.close()
-    metrics, plots = write_metrics(out, config, store)
+    with _disk_full_stops(out, store):
+        metrics, plots = write_metrics(out, config, store)
     stopped = store.get_meta("stopped") or {}
     return ExploreResult(out, metrics, tuple(plots), str(stopped.get("message", "")) if stopped else "")

@@ -234,7 +234,7 @@ class RunStore:
             raise RunStoreError(f"cannot open the run store {path}: {error}") from None
         try:
             if existing:
-                _check_tables(db, path)
+                check_schema(db, path)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
             db.executescript(SCHEMA)
@@ -468,8 +468,9 @@ def _publish(draft: Path, path: Path) -> None:
         os.replace(draft, path)
 
 
-def _check_tables(db: sqlite3.Connection, path: Path) -> None:
-    """RunStoreError naming the tables an existing store lacks (a damaged file, or some other database)."""
+def check_schema(db: sqlite3.Connection, path: Path) -> None:
+    """RunStoreError naming the tables, or the columns of a table, an existing store lacks (a damaged file, or
+    some other database that happens to use the same table names)."""
     found = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     missing = [name for name in REQUIRED_TABLES if name not in found]
     if missing:
@@ -478,6 +479,30 @@ def _check_tables(db: sqlite3.Connection, path: Path) -> None:
             f"{path} is damaged: it lacks the run store's {tables} table{'s' if len(missing) > 1 else ''}, "
             "so its run can be neither resumed nor reported"
         )
+    for table, columns in _schema_columns().items():
+        if table not in found:
+            continue
+        have = {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
+        lacking = [c for c in columns if c not in have]
+        if lacking:
+            raise RunStoreError(
+                f"{path} is not a run store written by this ive: its {table} table lacks the columns "
+                f"{', '.join(lacking)}, so its run can be neither resumed nor reported"
+            )
+
+
+_COLUMNS: dict[str, tuple[str, ...]] = {}
+
+
+def _schema_columns() -> dict[str, tuple[str, ...]]:
+    """Each table's columns as `SCHEMA` creates them (read once from an in-memory database)."""
+    if not _COLUMNS:
+        with contextlib.closing(sqlite3.connect(":memory:")) as db:
+            db.executescript(SCHEMA)
+            for (table,) in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall():
+                if not table.startswith("sqlite_"):
+                    _COLUMNS[table] = tuple(row[1] for row in db.execute(f"PRAGMA table_info({table})"))
+    return _COLUMNS
 
 
 _STEP_COLUMNS = (

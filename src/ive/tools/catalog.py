@@ -47,7 +47,10 @@ def tool_box(names: Iterable[str] = PAPER_TOOLS, workspace: Workspace = DEFAULT_
     for name in names:
         if name not in _FACTORIES:
             raise ValueError(f"unknown tool {name!r}; known tools: {', '.join(_FACTORIES)}")
-        tool = _FACTORIES[name](workspace)
+        try:
+            tool = _FACTORIES[name](workspace)
+        except Exception as error:  # a plugin's factory: name it, never a traceback
+            raise ValueError(f"the tool {name!r} could not be built: {type(error).__name__}: {error}") from None
         if tool.name != name:
             raise ValueError(f"the tool registered as {name!r} calls itself {tool.name!r}")
         tools.append(tool)
