@@ -335,10 +335,18 @@ def test_chat_models_passed_to_explore_serve_their_modules_and_are_recorded_as_g
     assert result.metrics["method"] == "ive@explorer=given:my-planner"
     config = json.loads((out / "config.json").read_text())
     config["steps"] = 3
-    (out / "config.json").write_text(json.dumps(config))
+    _rewrite_config(out, config)  # one more interaction to go
     with pytest.raises(ConfigError, match="the explorer was a chat model passed to explore\\(\\) \\(my-planner\\)"):
         resume(out)
     assert resume(out, models={"explorer": planner}).metrics["interactions"] == 3
+
+
+def _rewrite_config(out: Path, config: dict) -> None:
+    """Write `config` as the run's, in both its copies (config.json and the store's record), as a run that had
+    been started with it would hold them: a resume refuses a config.json that differs from the store's."""
+    (out / "config.json").write_text(json.dumps(config))
+    with RunStore.open(out / "run.sqlite") as store:
+        store.set_meta("config", config)
 
 
 # --- older runs ---------------------------------------------------------------------------------------------
@@ -372,7 +380,7 @@ def test_a_run_with_an_old_config_resumes_reports_and_summarises(tmp_path: Path)
     agent = {k: v for k, v in agent.items() if k not in ("max_calls", "max_cost")}
     config["agent"] = {**agent, "explorer": "auto", "model": None}  # as runs before per-module models wrote it
     config["steps"] = 3
-    (out / "config.json").write_text(json.dumps(config))
+    _rewrite_config(out, config)
     (out / "metrics.json").unlink()
     result = runner.invoke(app, ["explore", "--resume", str(out)])
     assert result.exit_code == 0, result.output

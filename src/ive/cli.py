@@ -137,7 +137,8 @@ def explore(
         int | None, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
     ] = None,
     timeout: Annotated[
-        float | None, typer.Option(help="Seconds one model request may take (model servers; default 60).")
+        float | None,
+        typer.Option(help="Seconds one model request may take, connect to last byte (model servers; default 60)."),
     ] = None,
     retries: Annotated[
         int | None, typer.Option(help="Retries of a model request after a transient failure (default 2).")

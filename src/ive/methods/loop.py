@@ -873,7 +873,7 @@ class LoopSession:
             self._empty_cycles = 0 if plan.skills else self._empty_cycles + 1
             if self._empty_cycles >= MAX_EMPTY_CYCLES:
                 raise RunError(
-                    f"{self._empty_cycles} cycles in a row produced nothing to execute (last attempts: "
+                    f"{_cycles(self._empty_cycles)} in a row produced nothing to execute (last attempts: "
                     f"{[a.error for a in plan.attempts]}); the run store keeps every attempt and model call"
                 )
             step = self.recorder.steps_done
@@ -1027,7 +1027,7 @@ class LoopSession:
             else "models " + ", ".join(f"the {m}'s {self.backends.get(m, '?')}" for m in failed)
         )
         raise RunError(
-            f"{modules} produced nothing usable in {self._failed_cycles} cycles in a row ({named}); last error: "
+            f"{modules} produced nothing usable in {_cycles(self._failed_cycles)} in a row ({named}); last error: "
             f"{last} (every call is in the run store; check the model server, or raise --max-failed-cycles)"
         )
 
@@ -1087,3 +1087,7 @@ def call_record(call: ModelCall, cycle: int, step: int | None) -> CallRecord:
     if call.completion is None and isinstance(latency, int | float):
         record = replace(record, latency_s=float(latency))
     return CallRecord.at(record, cycle, step)
+
+
+def _cycles(count: int) -> str:
+    return f"{count} cycle" if count == 1 else f"{count} cycles"

@@ -3,12 +3,14 @@
 The agent's modules already describe every request they make as an `ive.agent.types.ModelCall`
 (request, completion, error, attempt). This module turns such a call into a `ModelCallRecord` a run
 store can write as one row (module, prompt text, image hashes, response, tokens, latency, cost),
-sums records into `CallTotals`, and offers `CallLog`, a sink to pass as a module's ``on_call``.
+sums records into `CallTotals`, and offers `CallLog`, a sink to pass as a module's ``on_call``;
+`usage_of` reads the token counts a server reports, refusing any that is not one.
 It reads calls structurally (`ModuleCall`), so ``ive.models`` does not import the agent.
 """
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 from collections.abc import Callable, Iterable
@@ -80,6 +82,55 @@ def estimate_cost(model: str, usage: Usage) -> float | None:
     cached_price = price.input if price.cached_input is None else price.cached_input
     spent = (usage.prompt_tokens - cached) * price.input + cached * cached_price
     return (spent + usage.completion_tokens * price.output) / 1_000_000
+
+
+# --- usage ---------------------------------------------------------------------------------------
+
+MAX_TOKEN_COUNT = 1_000_000_000
+"""The most tokens one call may report in a count: beyond any model's context and far inside SQLite's
+integers, so a larger count is garbage from the server, never a bill."""
+
+
+def usage_of(reported: object) -> Usage:
+    """The `Usage` in an OpenAI-style ``usage`` object (``prompt_tokens``, ``completion_tokens``, and
+    ``prompt_tokens_details.cached_tokens``); a missing or null object or count counts no tokens, and
+    fields nobody reads are ignored.
+
+    Raises:
+        ValueError: `reported` is not an object, or a count is not a whole number from 0 to
+            `MAX_TOKEN_COUNT` (a negative, a fraction, ``1e300``, a string, a boolean); the message names
+            the field and quotes what came.
+    """
+    if reported is None:
+        return Usage()
+    if not isinstance(reported, dict):
+        raise ValueError(f"usage is {_quoted(reported)}, expected an object of token counts")
+    details = reported.get("prompt_tokens_details")
+    if details is not None and not isinstance(details, dict):
+        raise ValueError(f"usage.prompt_tokens_details is {_quoted(details)}, expected an object")
+    return Usage(
+        prompt_tokens=_token_count(reported.get("prompt_tokens"), "usage.prompt_tokens"),
+        completion_tokens=_token_count(reported.get("completion_tokens"), "usage.completion_tokens"),
+        cached_prompt_tokens=_token_count(
+            (details or {}).get("cached_tokens"), "usage.prompt_tokens_details.cached_tokens"
+        ),
+    )
+
+
+def _token_count(value: object, field: str) -> int:
+    if value is None:
+        return 0
+    if isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= MAX_TOKEN_COUNT:
+        return value
+    raise ValueError(f"{field} is {_quoted(value)}, expected a whole number of tokens from 0 to {MAX_TOKEN_COUNT:,}")
+
+
+def _quoted(value: object, limit: int = 60) -> str:
+    try:
+        text = json.dumps(value)
+    except (TypeError, ValueError):
+        text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # --- records --------------------------------------------------------------------------------------

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .base import ChatRequest, Completion, ModelError, Usage
+from .accounting import usage_of
+from .base import ChatRequest, Completion, ModelError
 from .openai_compat import MAX_REPLY_CHARS, cap_reply, failed_after, to_openai_message
 
 logger = logging.getLogger(__name__)
@@ -243,11 +244,10 @@ class LlamaCppChatModel:
                 raise failed_after(ModelError(f"llama.cpp failed on {self.name}: {error}"), started) from error
         latency = time.perf_counter() - started
         choice = response["choices"][0]
-        usage = response.get("usage") or {}
         return Completion(
             text=cap_reply(choice["message"].get("content") or "", MAX_REPLY_CHARS),
             model=self.name,
-            usage=Usage(int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0))),
+            usage=usage_of(response.get("usage")),
             latency_s=latency,
             cost_usd=0.0,
             finish_reason=choice.get("finish_reason") or "",
