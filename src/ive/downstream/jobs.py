@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ive.runs.config import WorldConfig
+from ive.runs.recorder import STORE_FILE
 
 from .config import DownstreamError
 from .progress import OnStage, StageProgress, silent
@@ -151,7 +152,7 @@ class Context:
 
     def behaviour_run(self, method: str) -> Path | None:
         path = self.out / "behaviour" / _method_dir(method) / f"seed{self.config.behaviour_seed}"
-        return path if (path / STORE).is_file() else None
+        return path if (path / STORE_FILE).is_file() else None
 
     def _wm_sets(self, on_progress: OnStage) -> None:
         from .data import load_run, neutral_set, run_transition_set
@@ -177,7 +178,7 @@ class Context:
                 encoder.steps_per_layout, wm.view, on_progress,
             ).save(sets / "pool.npz")  # fmt: skip
         methods = sorted({e.method for e in self.explorers if not e.control})
-        self._behaviour_runs([m for m in methods if m in config.methods or _registered(m)], on_progress)
+        self._behaviour_runs([m for m in methods if _runnable(m)], on_progress)
         for method in methods:
             run_dir = self.behaviour_run(method)
             path = sets / f"behaviour-{_method_dir(method)}.npz"
@@ -254,23 +255,24 @@ class Context:
         return max(budgets)
 
 
-STORE = "run.sqlite"
-
-
 def _method_dir(method: str) -> str:
     from ive.compare import method_dirname
 
     return method_dirname(method)
 
 
-def _registered(method: str) -> bool:
+def _runnable(method: str) -> bool:
+    """Whether `ive compare` can run `method` for its held-out behaviour: a registered method that needs no
+    person (people's sessions join as run directories and have no behaviour run)."""
     from ive.methods import MethodError, parse_method
 
+    if method.startswith("human"):
+        return False
     try:
         parse_method(method)
     except (MethodError, ValueError):
         return False
-    return not method.startswith("human")
+    return True
 
 
 # --- stage 4: one model ----------------------------------------------------------------------------------------

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -37,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from ive.runs.config import ConfigError, WorldConfig, check_count
-from ive.runs.recorder import STORE_FILE, episode_seed
+from ive.runs.recorder import STORE_FILE
 
 from .bc_config import BCConfig
 from .config import DownstreamError, WMConfig, require
@@ -436,12 +435,3 @@ def run_jobs(
                     ready = waiting + ready  # the world models go next
                     waiting = []
     return results, failed
-
-
-def cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def fixed_layout(seed: int) -> int:
-    """The layout an explorer seed starts from (its first episode's): the paper's fixed initial observation."""
-    return episode_seed(seed, 0)
