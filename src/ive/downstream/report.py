@@ -401,12 +401,21 @@ def _wm_paired(ref: Mapping[tuple[int, int], Mapping[str, Any]], rows: Sequence[
     return f"{fmt(diff.mean, 3)}: {diff.above} of {diff.n}, p {fmt(diff.p, 3)}"
 
 
-def wm_matrix(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, horizon: int = 1) -> Table:
-    """Train-on-A, test-on-B: token skill of each method's models on each method's held-out behaviour."""
+def wm_matrix(
+    rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget: int, horizon: int = 1, key: str = "skill"
+) -> Table:
+    """Train-on-A, test-on-B: each method's models scored on each method's held-out behaviour (token skill, or
+    with `key` ``pred_token_mse`` the prediction's token MSE x 1000, which stays readable where copying is
+    nearly exact)."""
     tested = sorted({n.split(" ", 1)[1] for r in rows for n in r["tests"] if n.startswith("behaviour ")})
+    mse = key == "pred_token_mse"
+    what = "token MSE x 1000 (lower is better)" if mse else "token skill"
     table = Table(
-        f"World model, trained on A (rows), tested on B's held-out behaviour (columns), {horizon}-step token skill",
-        "Each method's behaviour: a run on layouts no training run saw; mean ± sd over seeds x training seeds.",
+        f"World model, trained on A (rows), tested on B's held-out behaviour (columns), {horizon}-step {what}",
+        "Each method's behaviour: a run from seed 1000 on layouts no training run saw, every executed transition; "
+        "mean ± sd over seeds x training seeds. Where a behaviour rarely moves anything (the RL explorers' picks "
+        "mostly hold nothing), copying the frame is nearly exact and the skill, a ratio to copying's error, "
+        "swings far below 0 for any predicted change; the token MSE beside it is the plain error.",
         ["trained on \\ tested on", *tested],
     )
     for method in methods:
@@ -415,7 +424,9 @@ def wm_matrix(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], budget:
             continue
         cells = [method]
         for other in tested:
-            values = [wm_metric(r["tests"].get(f"behaviour {other}", {}), horizon, "skill") for r in chosen]
+            values = [wm_metric(r["tests"].get(f"behaviour {other}", {}), horizon, key) for r in chosen]
+            if mse:
+                values = [None if v is None else 1000 * v for v in values]
             mean, sd, _ = mean_sd(values)
             cells.append(fmt(mean, 3, sd))
         table.rows.append(cells)
@@ -536,6 +547,7 @@ def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mappi
         horizons = [1, config.wm.rollout_horizon]
         tables += wm_tables(rows_wm, methods, budget, ["neutral", "structured"], horizons)
         tables.append(wm_matrix(rows_wm, methods, budget))
+        tables.append(wm_matrix(rows_wm, methods, budget, key="pred_token_mse"))
         curves_wm = wm_scaling(rows_wm, [m for m in methods if m in config.scaling_methods], ["neutral", "structured"])
         if curves_wm:
             path = scaling_figure(
