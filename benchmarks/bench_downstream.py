@@ -34,6 +34,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--train-seeds", type=int)
     parser.add_argument("--workers", type=int)
     parser.add_argument("--tasks", help="wm, bc or wm,bc")
+    parser.add_argument("--learners", help="policies, some of spatial,diffusion,retrieval (default: all)")
     parser.add_argument("--comparison", type=Path, help="use this comparison's runs instead of making them")
     parser.add_argument("--runs", type=Path, nargs="*", default=[], help="more run directories")
     return parser.parse_args()
@@ -71,6 +72,8 @@ def main() -> None:
     }  # fmt: skip
     if args.comparison:
         changes["methods"] = ()
+    if args.learners:
+        changes["bc"] = replace(config.bc, learners=tuple(args.learners.split(",")))
     config = replace(config, **{k: v for k, v in changes.items() if v is not None})
     clock, cpu = time.perf_counter(), cpu_seconds()
     result = run_protocol(config, args.out, args.runs, args.comparison, Reporter())

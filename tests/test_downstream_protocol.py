@@ -129,5 +129,6 @@ def test_bad_input_is_a_plain_error_with_exit_code_2(tmp_path):
     )
     assert "comparison.json" in error("downstream", "compare", str(tmp_path))
     assert "tasks must be" in error("downstream", "run", "--tiny", "--tasks", "rl", "--out", str(tmp_path / "o"))
+    assert "learners must be" in error("downstream", "run", "--tiny", "--learners", "act", "--out", str(tmp_path / "q"))
     assert "no run to learn from" in error("downstream", "run", "--methods", "", "--out", str(tmp_path / "p"))
-    assert not (tmp_path / "x").exists() and not (tmp_path / "p").exists()  # nothing written for bad input
+    assert not any((tmp_path / name).exists() for name in "xpq")  # nothing written for bad input

@@ -117,7 +117,9 @@ def export(
 METHODS_HELP = "Explorers to run (ive compare names), comma-separated; '' for none (then give --runs or --comparison)."
 
 
-def _protocol_config(tiny: bool, config_file: Path | None, changes: dict[str, Any]) -> Any:
+def _protocol_config(
+    tiny: bool, config_file: Path | None, changes: dict[str, Any], learners: tuple[str, ...] | None = None
+) -> Any:
     from dataclasses import replace
 
     from .protocol import ProtocolConfig
@@ -131,6 +133,8 @@ def _protocol_config(tiny: bool, config_file: Path | None, changes: dict[str, An
     else:
         base = ProtocolConfig.tiny() if tiny else ProtocolConfig()
     changes = {k: v for k, v in changes.items() if v is not None}
+    if learners is not None:
+        changes["bc"] = replace(base.bc, learners=learners)
     return replace(base, **changes) if changes else base
 
 
@@ -167,6 +171,9 @@ def run(
     ] = None,
     comparison: Annotated[Path | None, typer.Option(help="Use this comparison's runs instead of running.")] = None,
     tasks: Annotated[str | None, typer.Option(help="wm, bc or wm,bc.")] = None,
+    learners: Annotated[
+        str | None, typer.Option(help="Policies to train, some of spatial,diffusion,retrieval (default: all).")
+    ] = None,
     workers: Annotated[int | None, typer.Option(help="Processes that run jobs (both cores: 2).")] = None,
     test_seed: Annotated[int | None, typer.Option(help="Fixes every test set (independent of other seeds).")] = None,
     control: Annotated[
@@ -184,7 +191,7 @@ def run(
         "test_seed": test_seed, "control": control,
     }  # fmt: skip
     with _errors():
-        config = _protocol_config(tiny, config_file, changes)
+        config = _protocol_config(tiny, config_file, changes, _split(learners) if learners is not None else None)
     _run(config, out, runs, comparison)
 
 
