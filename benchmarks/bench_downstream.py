@@ -35,6 +35,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--workers", type=int)
     parser.add_argument("--tasks", help="wm, bc or wm,bc")
     parser.add_argument("--learners", help="policies, some of spatial,diffusion,retrieval (default: all)")
+    parser.add_argument("--report-only", action="store_true", help="train nothing: the tables of the finished jobs")
     parser.add_argument("--comparison", type=Path, help="use this comparison's runs instead of making them")
     parser.add_argument("--runs", type=Path, nargs="*", default=[], help="more run directories")
     return parser.parse_args()
@@ -76,12 +77,14 @@ def main() -> None:
         changes["bc"] = replace(config.bc, learners=tuple(args.learners.split(",")))
     config = replace(config, **{k: v for k, v in changes.items() if v is not None})
     clock, cpu = time.perf_counter(), cpu_seconds()
-    result = run_protocol(config, args.out, args.runs, args.comparison, Reporter())
+    result = run_protocol(config, args.out, args.runs, args.comparison, Reporter(), report_only=args.report_only)
     wall, used = time.perf_counter() - clock, cpu_seconds() - cpu
     print((result.out / "downstream.md").read_text())
     stages = ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items())
     print(f"wall {wall:.0f} s ({wall / 3600:.2f} h); CPU {used:.0f} s ({used / 3600:.2f} CPU h), this process and its")
     print(f"children; stages (wall): {stages}; jobs: {len(result.results)}, failed: {len(result.failed)}")
+    if args.report_only:
+        return
     record = {"wall_seconds": wall, "cpu_seconds": used, "stages": result.seconds, "failed": result.failed}
     (result.out / "cost.json").write_text(json.dumps(record, indent=2) + "\n")
     if result.failed:

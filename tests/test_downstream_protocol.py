@@ -61,6 +61,24 @@ def test_a_rerun_reads_every_finished_job_back(protocol):
 
 
 @pytest.mark.slow
+def test_report_only_trains_nothing_and_says_the_tables_are_partial(protocol):
+    def report_only() -> str:
+        result = CliRunner().invoke(app, ["downstream", "run", "--tiny", "--report-only", "--out", str(protocol)])
+        assert result.exit_code == 0, result.output
+        return (protocol / "downstream.md").read_text()
+
+    planned = len(list((protocol / "jobs").glob("*.json")))
+    job = sorted((protocol / "jobs").glob("bc-*.json"))[0]
+    aside = job.rename(job.with_name("aside"))
+    try:
+        assert f"Partial: {planned - 1} of {planned} jobs finished" in report_only()
+        assert not job.exists()  # not trained again
+    finally:
+        aside.rename(job)
+    assert "Partial" not in report_only()
+
+
+@pytest.mark.slow
 def test_the_test_sets_do_not_depend_on_which_explorers_join(protocol, tmp_path):
     """The goals come from the test seed and the layouts alone: a protocol over only the random explorer's runs
     builds the same goal sets as the one over ive and random."""

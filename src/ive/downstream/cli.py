@@ -138,14 +138,16 @@ def _protocol_config(
     return replace(base, **changes) if changes else base
 
 
-def _run(config: Any, out: Path, runs: list[Path] | None = None, comparison: Path | None = None) -> None:
+def _run(
+    config: Any, out: Path, runs: list[Path] | None = None, comparison: Path | None = None, report_only: bool = False
+) -> None:
     from .config import require
     from .protocol import run_protocol
 
     with _errors():
         require()  # before anything runs: a missing extra is named with its install command
         with _Stages() as update:
-            result = run_protocol(config, out, runs or (), comparison, update)
+            result = run_protocol(config, out, runs or (), comparison, update, report_only=report_only)
     typer.echo((result.out / "downstream.md").read_text())
     for path in result.files:
         typer.echo(f"wrote:   {path}")
@@ -180,6 +182,9 @@ def run(
         bool | None, typer.Option("--control/--no-control", help="Train on the planner's demonstrations too.")
     ] = None,
     tiny: Annotated[bool, typer.Option("--tiny", help="CI sizes: every path in a few minutes.")] = False,
+    report_only: Annotated[
+        bool, typer.Option("--report-only", help="Train nothing: the tables of the jobs finished so far.")
+    ] = False,
     config_file: Annotated[Path | None, typer.Option("--config", help="A protocol.json (or its config).")] = None,
 ) -> None:
     """The downstream protocol (the paper's Tables 1 and 2): run the explorers, fix the test sets, train a world
@@ -192,7 +197,7 @@ def run(
     }  # fmt: skip
     with _errors():
         config = _protocol_config(tiny, config_file, changes, _split(learners) if learners is not None else None)
-    _run(config, out, runs, comparison)
+    _run(config, out, runs, comparison, report_only)
 
 
 def _half(task: str, doc: str) -> None:

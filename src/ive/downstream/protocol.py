@@ -335,8 +335,11 @@ def run_protocol(
     runs: Sequence[Path] = (),
     comparison: Path | None = None,
     on_progress: OnStage = silent,
+    report_only: bool = False,
 ) -> ProtocolResult:
-    """Run the protocol into `out` (see the module); rerunning resumes it. DownstreamError on unusable input."""
+    """Run the protocol into `out` (see the module); rerunning resumes it. DownstreamError on unusable input.
+    `report_only` trains nothing: the tables of the jobs finished so far, marked partial (a long run looked at
+    halfway)."""
     require()
     out = Path(out)
     if runs:
@@ -364,12 +367,16 @@ def run_protocol(
     everyone = [*explorers, *controls]
     planned = plan_jobs(config, everyone, budget)
     clock = time.perf_counter()
-    results, failed = run_jobs(context, planned, config.workers, on_progress)
+    if report_only:
+        finished = {job.key: job_code.read_result(out, job) for job in planned}
+        results, failed = {key: r for key, r in finished.items() if r is not None}, {}
+    else:
+        results, failed = run_jobs(context, planned, config.workers, on_progress)
     seconds["jobs"] = time.perf_counter() - clock
 
     from .report import write_protocol_report
 
-    files = write_protocol_report(context, everyone, results, seconds)
+    files = write_protocol_report(context, everyone, results, seconds, planned=len(planned))
     record = {
         "budget": budget, "explorers": [asdict(e) for e in everyone], "jobs": results, "seconds": seconds,
         "cpu_seconds": sum(r.get("cpu_seconds", 0.0) for r in results.values()),

@@ -505,10 +505,16 @@ def goal_listing(context: Any, names: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mapping[str, Mapping[str, Any]],
-                          seconds: Mapping[str, float] | None = None) -> tuple[Path, ...]:  # fmt: skip
+def write_protocol_report(
+    context: Any,
+    explorers: Sequence[Any],
+    results: Mapping[str, Mapping[str, Any]],
+    seconds: Mapping[str, float] | None = None,
+    planned: int | None = None,
+) -> tuple[Path, ...]:
     """``OUT/downstream.md`` (every table and the goal sets), ``OUT/downstream.json`` (the tables as cells, for
-    ``ive report``) and the scaling figures."""
+    ``ive report``) and the scaling figures. With fewer `results` than `planned` jobs the report says it is
+    partial."""
     from dataclasses import asdict
 
     out, config, budget = context.out, context.config, context.budget
@@ -543,7 +549,6 @@ def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mappi
             figures.append(path.name)
     if "wm" in config.tasks:
         rows_wm = wm_rows(results)
-        sets = context.wm_set_names()
         horizons = [1, config.wm.rollout_horizon]
         tables += wm_tables(rows_wm, methods, budget, ["neutral", "structured"], horizons)
         tables.append(wm_matrix(rows_wm, methods, budget))
@@ -556,9 +561,15 @@ def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mappi
             )  # fmt: skip
             files.append(path)
             figures.append(path.name)
-        del sets
     tables.append(cost_table(results, seconds or {}))
-    text = "# Downstream protocol\n\n" + "\n".join(t.markdown() for t in tables)
+    text = "# Downstream protocol\n\n"
+    partial = planned is not None and len(results) < planned
+    if partial:
+        text += (
+            f"**Partial: {len(results)} of {planned} jobs finished.** Cells of the jobs still to run are empty; "
+            "rerun the protocol's command with the same output directory to finish it.\n\n"
+        )
+    text += "\n".join(t.markdown() for t in tables)
     if "bc" in config.tasks:
         names = sorted({context.fixed_set_name(e) for e in explorers}) + ["unseen"]
         text += "\n" + goal_listing(context, names)
@@ -566,7 +577,7 @@ def write_protocol_report(context: Any, explorers: Sequence[Any], results: Mappi
     report.write_text(text)
     summary = out / SUMMARY_FILE
     summary.write_text(json.dumps({
-        "budget": budget, "methods": methods, "figures": figures,
+        "budget": budget, "methods": methods, "figures": figures, "partial": partial,
         "tables": [{"title": t.title, "note": t.note, "header": t.header, "rows": t.rows} for t in tables],
     }, indent=1) + "\n")  # fmt: skip
     return (report, summary, *files)
