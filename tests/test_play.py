@@ -6,10 +6,12 @@ finishes early has its metrics, and the JSON endpoints never crash on bad reques
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -25,14 +27,20 @@ from ive.agent.symbolic import PerceptionDescriber
 from ive.methods import RunError, config_for, explore, method_name, methods, parse_method
 from ive.methods.human import (
     ENDED_META,
+    PROTOCOLS,
     HumanAgent,
     Objective,
     attach_channel,
     detach_channel,
     ended,
+    hand_point,
+    hand_target,
+    hand_tools,
     objectives_for,
+    study_log,
 )
 from ive.play import PlayServer, PlaySession, RunReader, create_app
+from ive.play.reader import graph_record
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.runs.recorder import pick_place_key
 from ive.runs.store import RunStore
@@ -137,14 +145,191 @@ def test_moved_by_hand_an_object_goes_where_it_is_put_with_no_robot(tmp_path: Pa
     with start(out, mode="hand") as session:
         refused = session.channel.submit(STACK)
         assert not refused.accepted and "expected one of the tools ['hand']" in refused.errors[0]
-        outside = session.channel.submit("hand(green star, 0.9, 0.1, 0)")
-        assert "expected X in [0.25, 0.75], got '0.9'" in outside.errors[0]
-        assert session.channel.submit("hand(green star, 0.62, 0.31, 90)").accepted
-    (step,) = stored(out)[0]
-    assert step.skill == "hand(green star, 0.62, 0.31, 90)" and step.succeeded
-    assert np.allclose(step.poses["green star"].position[:2], (0.62, 0.31), atol=0.005)
-    assert step.outcome["command"]["rotation"] == pytest.approx(np.pi / 2)
-    assert step.action_key.endswith(">D9")  # put down at x 0.62 m (row D), y 0.31 m (column 9)
+        outside = session.channel.submit("hand(green star, 120, 10, 0)")
+        assert "expected X in [0.0, 100.0], got '120'" in outside.errors[0]
+        metres = session.channel.submit("hand(green star, 0.62, 0.31)")
+        assert not metres.accepted and "expected a grid cell A1..E10, got '0.62'" in metres.errors[0]
+        assert session.channel.submit("hand(green star, D9, 90)").accepted  # a cell of the grid
+        assert session.channel.submit("hand(red round, 12.5, 41, 0)").accepted  # cm right and down in the top view
+    cell, point = stored(out)[0]
+    assert cell.skill == "hand(green star, D9, 90)" and cell.succeeded
+    assert np.allclose(cell.poses["green star"].position[:2], DEFAULT_WORKSPACE.cell_center("D9"), atol=0.005)
+    assert cell.outcome["command"]["rotation"] == pytest.approx(np.pi / 2)
+    assert cell.action_key.endswith(">D9")
+    # 12.5 cm right of the grid's left edge (column 2), 41 cm down from its top edge (row E): x 0.66 m, y -0.375 m
+    assert np.allclose(point.poses["red round"].position[:2], (0.66, -0.375), atol=0.005)
+    assert point.action_key.endswith(">E2")
+
+
+def test_hand_modes_examples_are_hand_moves_and_its_axes_are_the_top_views():
+    tools = hand_tools(DEFAULT_WORKSPACE)
+    examples = [f"{spec.verb}({', '.join(spec.example)})" for spec in tools.specs]
+    assert examples == ["hand(green star, C7, 90)", "hand(green star, 62.5, 31, 0)"]
+    assert all(tools.parse(text, VIMA5).skills for text in examples)
+    top = TabletopEnv(preset="vima5")
+    try:
+        view = top.observe().top
+        for right, down in ((0, 0), (100, 0), (0, 50), (62.5, 31)):
+            (skill,) = tools.parse(f"hand(red round, {right}, {down}, 0)", VIMA5).skills
+            x, y, _ = hand_target(skill, DEFAULT_WORKSPACE)
+            rows, cols = view.world_to_pixels(np.array([[x, y, 0.0]]))
+            assert cols[0] == pytest.approx(right / 100 * 256 - 0.5, abs=0.6)  # X runs to the right of the image
+            assert rows[0] == pytest.approx(down / 50 * 128 - 0.5, abs=0.6)  # Y runs down it
+            assert hand_point(x, y, DEFAULT_WORKSPACE) == (right, down)
+    finally:
+        top.close()
+
+
+# --- the study: what is recorded, what is shown ---------------------------------------------------------
+
+
+def test_every_attempt_is_recorded_rejected_ones_with_their_error_and_think_time(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out, participant="p-0042") as session:
+        assert not session.channel.state().started  # the start screen is up
+        assert session.channel.start().accepted and session.channel.state().started
+        assert not session.channel.submit("move(purple cat, B3)", think_s=2.5).accepted  # an unknown object
+        assert not session.channel.submit("move(red round, Z9)", think_s=1.25).accepted  # a bad cell
+        assert not session.channel.submit("move(red round", think_s=-3).accepted  # unparsable; no think time
+        assert session.channel.submit(STACK, think_s=4.0).accepted
+    with RunStore.open(out / "run.sqlite") as store:
+        log = study_log(store)
+        (cycle,) = store.cycles()
+    assert [e["event"] for e in log] == ["start", "attempt", "attempt", "attempt", "attempt", "pause"]
+    assert log[0]["participant"] == "p-0042" and log[0]["shown"] == "study" and log[0]["mode"] == "novice"
+    attempts = log[1:5]
+    assert [a["text"] for a in attempts] == ["move(purple cat, B3)", "move(red round, Z9)", "move(red round", STACK]
+    assert [a["accepted"] for a in attempts] == [False, False, False, True]
+    assert "expected one of the objects" in attempts[0]["errors"][0]
+    assert "expected a grid cell A1..E10, got 'Z9'" in attempts[1]["errors"][0]
+    assert "expected ')' closing the call" in attempts[2]["errors"][0]
+    assert [a["think_s"] for a in attempts[:2]] + [attempts[3]["think_s"]] == [2.5, 1.25, 4.0]
+    assert 0 <= attempts[2]["think_s"] == attempts[2]["waited_s"] < 5  # the page's was no time: the server's
+    assert attempts[3]["cycle"] == cycle.cycle and attempts[3]["steps"] == [0]
+    assert cycle.record["think_s"] == 4.0 and all(e["active_s"] >= 0 for e in log)
+
+
+def test_ive_runs_steps_prints_the_think_time_and_runs_attempts_the_study_log(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from ive.cli import app
+
+    out = tmp_path / "run"
+    with start(out) as session:
+        session.channel.submit(STACK, think_s=3.5)
+        session.channel.submit("move(red round, B3); arrange(blue ring)", think_s=7.0)
+    lines = [json.loads(line) for line in CliRunner().invoke(app, ["runs", "steps", str(out)]).output.splitlines()]
+    assert lines[0]["think_s"] == 3.5 and lines[1]["think_s"] == 7.0
+    assert all(line["think_s"] is None for line in lines[2:])  # the rest of a command was issued with it
+    log = CliRunner().invoke(app, ["runs", "attempts", str(out)])
+    events = [json.loads(line) for line in log.output.splitlines()]
+    assert [e["event"] for e in events] == ["start", "attempt", "attempt", "pause"] and events[2]["think_s"] == 7.0
+    agent = tmp_path / "random"
+    explore(config_for("random", steps=2, save_frames=False), agent)
+    refused = CliRunner().invoke(app, ["runs", "attempts", str(agent)])
+    assert refused.exit_code == 2 and "holds no study log" in " ".join(refused.output.split())
+
+
+def test_pauses_and_resumes_are_recorded_and_the_clock_goes_on(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out) as session:
+        session.channel.start()
+        session.channel.submit(STACK)
+    resumed = PlaySession.resume(out)
+    resumed.wait_ready()
+    with resumed:
+        assert not resumed.channel.state().started  # a new sitting: the start screen again
+        assert resumed.channel.state().record["sittings"] == 1
+        resumed.channel.start()
+        resumed.channel.submit("arrange(blue ring)")
+        assert resumed.channel.finish().accepted
+    with RunStore.open(out / "run.sqlite") as store:
+        log = study_log(store)
+        record = ended(store)
+    assert [e["event"] for e in log] == ["start", "attempt", "pause", "resume", "attempt", "end"]
+    assert log[3]["interactions"] == 1 and log[3]["active_s"] == log[2]["active_s"]  # a pause is not play
+    assert record["active_s"] >= log[2]["active_s"] and record["participant"] == ""
+
+
+def test_the_time_limit_ends_the_session_as_finished(tmp_path: Path):
+    out = tmp_path / "run"
+    session = start(out, time_limit=0.02)  # 1.2 s of play
+    session.channel.start()
+    assert session.channel.submit(STACK).accepted
+    assert session.done.wait(20) and session.error is None
+    *_, record = stored(out)
+    assert record["reason"] == "the time limit is reached" and record["interactions"] == 1
+    assert session.channel.state().status == "finished" and session.channel.state().time_left == 0
+    assert (out / "metrics.json").is_file()
+
+
+def test_a_consent_line_must_be_agreed_to_before_the_first_move(tmp_path: Path):
+    out = tmp_path / "run"
+    with start(out, consent="I agree that my moves are recorded for research.") as session:
+        refused = session.channel.submit(STACK)
+        assert not refused.accepted and "has not agreed yet" in refused.errors[0]
+        assert not session.channel.start(consented=False).accepted
+        assert session.channel.start(consented=True).accepted
+        assert session.channel.submit(STACK).accepted
+    with RunStore.open(out / "run.sqlite") as store:
+        first = study_log(store)[0]
+    assert first["consented"] is True and first["consent"].startswith("I agree")
+    config = json.loads((out / "config.json").read_text())
+    assert config["agent"]["consent"].startswith("I agree") and config["agent"]["shown"] == "study"
+
+
+def test_a_study_session_sends_nothing_an_evaluation_oracle_computes(tmp_path: Path):
+    from starlette.testclient import TestClient
+
+    for mode, options in (("novice", {}), ("expert", {}), ("hand", {}), ("novice", {"shown": "demo"})):
+        out = tmp_path / f"{mode}-{options.get('shown', 'study')}"
+        skill = "hand(green star, D9, 0)" if mode == "hand" else STACK
+        with start(out, mode=mode, **options) as session:
+            session.channel.submit(skill)
+            client = TestClient(create_app(out, session), base_url="http://127.0.0.1:8765")
+            info = client.get("/api/info").json()
+            timeline = client.get("/api/timeline?after=0").text
+            demo = options.get("shown") == "demo"
+            assert info["shown"] == ("demo" if demo else "study") and info["protocol"] == PROTOCOLS[mode].to_dict()
+            for field in ("eval_graph", "unique_eval", "unique_agent", '"new"'):
+                assert (field in timeline) == demo, (mode, field)
+            assert ("agent_graph" in timeline) == (demo or mode == "expert")  # the expert is judged on it
+            client.app.state.play.close()
+    view = TestClient(create_app(tmp_path / "novice-study"), base_url="http://127.0.0.1:8765")
+    assert "eval_graph" in view.get("/api/timeline?after=0").text  # `ive view` is the researcher's: everything
+    view.app.state.play.close()
+
+
+def test_a_session_recorded_before_study_mode_loads_as_a_demo():
+    old = {"type": "human", "mode": "expert", "objectives_seed": 3, "tools": ["relation", "grid", "arrange"]}
+    agent = ExploreConfig.from_dict({"agent": old}).agent
+    assert agent.shown == "demo" and agent.participant == "" and agent.image_size == (256, 512)
+    assert config_for("human-expert").agent.shown == "study"
+    with pytest.raises(ConfigError, match="participant must be a pseudonymous id"):
+        HumanAgent(participant="Alice Smith")
+    with pytest.raises(ConfigError, match="time_limit must be minutes"):
+        HumanAgent(time_limit=0)
+
+
+def test_the_person_sees_the_views_larger_while_perception_keeps_the_simulators(tmp_path: Path):
+    from PIL import Image
+    from starlette.testclient import TestClient
+
+    out = tmp_path / "run"
+    with start(out) as session:
+        session.channel.submit(STACK)
+        client = TestClient(create_app(out, session), base_url="http://127.0.0.1:8765")
+        shown = Image.open(io.BytesIO(client.get("/views/step00000_top.png").content))
+        earlier = Image.open(io.BytesIO(client.get("/views/episode000_start_front.png").content))
+        saved = Image.open(io.BytesIO(client.get("/frames/step00000_top.png").content))
+        assert shown.size == earlier.size == (512, 256) and saved.size == (256, 128)
+        assert session.channel.state().observation.top.shape == (128, 256)  # what perception and the tools read
+        client.app.state.play.close()
+
+
+def test_the_page_draws_the_edges_of_any_relation_vocabulary():
+    text = "Nodes: red round, blue ring\nRelations: <red round, To The Left Of (close), blue ring>"
+    assert graph_record(text)["edges"] == [["red round", "To The Left Of (close)", "blue ring"]]
 
 
 # --- the expert's objectives ----------------------------------------------------------------------------
@@ -286,6 +471,35 @@ def test_ive_play_prints_its_address_and_pauses_on_ctrl_c(tmp_path: Path):
     assert bad.returncode == 2 and "--mode must be one of novice, expert, hand" in " ".join(bad.stderr.split())
 
 
+def test_a_busy_port_creates_nothing_so_a_retry_with_port_0_starts(tmp_path: Path):
+    from typer.testing import CliRunner
+
+    from ive.cli import app
+
+    out = tmp_path / "run"
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        busy = CliRunner().invoke(app, ["play", "--out", str(out), "--port", str(taken.getsockname()[1])])
+    assert busy.exit_code == 2 and "pass --port 0 for any free port" in " ".join(busy.output.split())
+    assert not out.exists()  # nothing half-made to refuse the retry
+    process = subprocess.Popen(
+        [sys.executable, "-c", _PLAY_SCRIPT, "play", "--out", str(out), "--port", "0", "--participant", "p-7"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    url = process.stdout.readline().strip()
+    assert url.startswith("http://127.0.0.1:"), process.stderr.read()
+    assert post(url + "api/start", {})["reply"]["accepted"]
+    assert post(url + "api/skill", {"text": STACK, "think_ms": 1500})["reply"]["accepted"]
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=30)
+    assert process.returncode == 0, err
+    assert json.loads((out / "config.json").read_text())["agent"]["participant"] == "p-7"
+    with RunStore.open(out / "run.sqlite") as store:
+        assert [e["event"] for e in study_log(store)] == ["start", "attempt", "pause"]
+        assert study_log(store)[1]["think_s"] == 1.5
+
+
 # --- the server -----------------------------------------------------------------------------------------
 
 
@@ -328,8 +542,21 @@ def test_the_endpoints_answer_bad_requests_and_never_crash(tmp_path: Path):
         info = get(url + "api/info")
         assert info["objects"] == list(VIMA5) and not info["readonly"] and len(info["views"]["top"]["labels"]) == 50
         assert get(url + "api/timeline?after=x&wait=nan")["total"] == 1  # bad numbers read as defaults
-        answer = post(url + "api/skill", {"text": STACK, "known": 1})
+        click = {"input": "click on the top view at (1, 1): cell A1, no object", "error": "click an object first"}
+        assert "has not started" in post(url + "api/rejected", click)["reply"]["errors"][0]  # nothing before Start
+        answer = post(url + "api/skill", {"text": STACK, "known": 1, "via": "typed"})
         assert answer["reply"]["accepted"] and [p["skill"] for p in answer["positions"]] == [STACK]
+        assert post(url + "api/rejected", {"input": "click"})["status"] == 400  # what the page said is missing
+        assert post(url + "api/rejected", {"input": 3, "error": "x"})["status"] == 400
+        refused = post(url + "api/rejected", {**click, "think_ms": 900, "via": "click"})["reply"]
+        assert not refused["accepted"] and refused["errors"] == ["click an object first"]
+        assert post(url + "api/skill", {"text": "arrange(red round)", "via": "telepathy"})["reply"]["accepted"]
+        assert session.channel.state().record["rejected"] == 1 and session.channel.state().steps_done == 2
+    with RunStore.open(out / "run.sqlite") as store:
+        attempts = [e for e in study_log(store) if e["event"] == "attempt"]
+    assert [(a["via"], a["accepted"]) for a in attempts] == [("typed", True), ("click", False), (None, True)]
+    assert attempts[1]["text"] == click["input"] and attempts[1]["errors"] == [click["error"]]
+    assert attempts[1]["think_s"] == 0.9 and attempts[1]["cycle"] is None and attempts[1]["steps"] == []
 
 
 def test_view_is_read_only_and_follows_a_run_still_being_written(tmp_path: Path):

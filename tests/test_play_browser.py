@@ -1,7 +1,13 @@
 """`ive play` and `ive view` in headless Chromium (Playwright driving Debian's /usr/bin/chromium): a person's
 skills typed (with completion) and clicked, bad input shown as the parser's message, a drag in hand mode,
-every step found in the run store, a live run followed, a screenshot check shown to fail on a broken
-page, and a short session in each mode in a comparison table beside ive and random.
+every step found in the run store, a live run followed, and a screenshot check shown to fail on a broken
+page.
+
+Each mode's study session is played end to end, start screen to end screen: nothing an evaluation oracle
+computes reaches the page, rejected inputs (the parser's and the page's own) and think times are stored,
+the result of a move is in view at 1280x800, one move has one number everywhere, finishing ends on a
+thank-you, never an error badge, and the session is a run `ive compare --runs` takes. (Many participants
+compared with IVE: tests/test_study.py, driving sessions through the channel the page uses.)
 
 The page loads nothing from the network: every request it makes is checked to go to 127.0.0.1.
 """
@@ -10,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import shutil
 import threading
 import time
@@ -61,6 +66,17 @@ class Played:
     page: object
     requests: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
+    answers: list = field(default_factory=list)
+
+    def answer_texts(self) -> str:
+        """Every JSON answer the page got from the API so far, as one text."""
+        texts = []
+        for answer in self.answers:
+            try:
+                texts.append(answer.text())
+            except Exception:  # an answer still streaming or gone with its page
+                continue
+        return "\n".join(texts)
 
     def steps(self) -> list:
         with RunStore.open(self.out / "run.sqlite") as store:
@@ -74,20 +90,38 @@ class Played:
 
 
 @contextlib.contextmanager
-def playing(browser, out: Path, mode: str = "novice", steps: int = 50, **options) -> Iterator[Played]:
+def playing(
+    browser, out: Path, mode: str = "novice", steps: int = 50, viewport=(1400, 1100), begin: bool = True, **options
+) -> Iterator[Played]:
+    """A session served to a new page; with `begin`, past its start screen (the Start button pressed)."""
     session = PlaySession.start(config_for(f"human-{mode}", steps=steps, **options), out)
     session.wait_ready()
     with PlayServer(create_app(out, session)) as server:
-        page = browser.new_page(viewport={"width": 1400, "height": 1100})
+        session.on_done = lambda: threading.Timer(0.3, server.request_stop).start()  # as `ive play` does
+        page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
         played = Played(out, session, server, page)
         watch(page, played.requests, played.problems)
+        page.on("response", lambda answer: played.answers.append(answer) if "/api/" in answer.url else None)
         page.goto(server.url)
         played.wait_shown(0)
+        if begin:
+            page.wait_for_selector("#start-screen:not([hidden])")
+            if options.get("consent"):
+                page.check("#consent")
+            page.click("#start-button")
+            page.wait_for_selector("#start-screen", state="hidden")
         try:
             yield played
         finally:
             page.close()
             session.close()
+
+
+def issue(page, skill: str) -> None:
+    """Type a whole skill and send it, as a person who knows the syntax does."""
+    page.fill("#skill-input", skill)
+    page.press("#skill-input", "Escape")
+    page.press("#skill-input", "Enter")
 
 
 def watch(page, requests: list[str], problems: list[str]) -> None:
@@ -118,7 +152,7 @@ def image_pixels(page, selector: str) -> np.ndarray:
 
 
 def page_point(page, view: str, col: float, row: float) -> tuple[float, float]:
-    """Where image pixel (row, col) of a view lies on the page."""
+    """Where image pixel (row, col) of a view (the simulator's 128 x 256 pixels) lies on the page."""
     box = page.locator(f"#overlay-{view}").bounding_box()
     return box["x"] + (col + 0.5) / 256 * box["width"], box["y"] + (row + 0.5) / 128 * box["height"]
 
@@ -152,27 +186,29 @@ def free_cell(session: PlaySession) -> tuple[str, float, float]:
 
 
 def test_the_page_shows_both_views_with_the_grid_the_graph_and_the_vocabulary(browser, tmp_path: Path):
-    with playing(browser, tmp_path / "run") as played:
+    with playing(browser, tmp_path / "run", shown="demo") as played:
         page = played.page
         for view in ("top", "front"):
-            assert page.evaluate(f"document.getElementById('view-{view}').naturalWidth") == 256
+            assert page.evaluate(f"document.getElementById('view-{view}').naturalWidth") == 512  # readable: 2x
             assert page.locator(f"#overlay-{view} text.cell").count() == 50
             assert page.locator(f"#overlay-{view} line.grid").count() == 6 + 11
         assert page.locator("#agent-graph g.node").count() == 5
         assert "move(obj_a, RELATION, obj_b)" in page.inner_text("#vocabulary")
-        assert page.locator("#eval-panel").get_attribute("open") is None  # collapsed
+        assert page.locator("#eval-panel").get_attribute("open") is None  # a demo shows it, collapsed
         assert page.locator("#eval-graph g.node").count() == 5
+        assert "unique graphs" in page.inner_text("#counts")
         assert "your turn" in page.inner_text("#status")
+        assert "row A at the top" in page.inner_text(".view[data-view='top'] figcaption")
         assert not played.problems and not offsite(played.requests)
 
 
 def test_a_typed_skill_with_completion_changes_the_frames_and_the_scene_graph(browser, tmp_path: Path):
-    with playing(browser, tmp_path / "run") as played:
+    with playing(browser, tmp_path / "run", mode="expert") as played:  # the expert sees the perceived graph
         page = played.page
         before = image_pixels(page, "#view-top")
         type_skill(page, ["move(gr", "<Tab>", "Sta", "<Tab>", "yel", "<Tab>"])
         played.wait_shown(1)
-        assert page.evaluate("document.getElementById('view-top').getAttribute('src')") == "/frames/step00000_top.png"
+        assert page.evaluate("document.getElementById('view-top').getAttribute('src')") == "/views/step00000_top.png"
         assert "green star | Stacked On | yellow block" in page.get_attribute("#agent-graph", "data-edges")
         assert page.locator("#agent-graph g.edge[data-relation='Stacked On']").count() == 1
         after = image_pixels(page, "#view-top")
@@ -206,28 +242,31 @@ def test_a_clicked_skill_moves_an_object_to_the_cell_clicked(browser, tmp_path: 
         assert not played.problems
 
 
-@pytest.mark.parametrize(
-    ("text", "message"),
-    [
-        ("move(purple cat, B3)", "expected one of the objects"),
-        ("move(red round, Z9)", "expected a grid cell A1..E10, got 'Z9'"),
-        ("move(red round", "expected ')' closing the call"),
-        ("dance(red round)", "expected one of the tools"),
-    ],
-)
-def test_bad_input_shows_the_parsers_message_and_records_nothing(browser, tmp_path: Path, text: str, message: str):
+BAD_INPUT = {
+    "move(purple cat, B3)": "expected one of the objects",
+    "move(red round, Z9)": "expected a grid cell A1..E10, got 'Z9'",
+    "move(red round": "expected ')' closing the call",
+    "dance(red round)": "expected one of the tools",
+}
+
+
+def test_bad_input_shows_the_parsers_message_and_records_it_as_a_rejected_attempt_only(browser, tmp_path: Path):
+    from ive.methods.human import study_log
+
     with playing(browser, tmp_path / "run") as played:
         page = played.page
-        page.fill("#skill-input", text)
-        page.press("#skill-input", "Escape")
-        page.press("#skill-input", "Enter")
-        page.wait_for_function("document.getElementById('errors').textContent.length > 0")
-        assert message in page.inner_text("#errors")
-        assert played.steps() == [] and played.shown() == 0
+        for text, message in BAD_INPUT.items():
+            issue(page, text)
+            page.wait_for_function(f"document.getElementById('errors').textContent.includes({message!r})")
+            assert played.steps() == [] and played.shown() == 0
         type_skill(page, [STACK])  # the page goes on working
         played.wait_shown(1)
         assert page.inner_text("#errors") == ""
         assert not played.problems
+    with RunStore.open(played.out / "run.sqlite") as store:
+        attempts = [e for e in study_log(store) if e["event"] == "attempt"]
+    assert [(a["text"], a["accepted"]) for a in attempts] == [*((t, False) for t in BAD_INPUT), (STACK, True)]
+    assert all(message in a["errors"][0] for a, message in zip(attempts, BAD_INPUT.values(), strict=False))
 
 
 def test_in_hand_mode_an_object_is_dragged_to_a_point(browser, tmp_path: Path):
@@ -258,9 +297,7 @@ def test_every_step_the_page_shows_is_in_the_run_store(browser, tmp_path: Path):
     with playing(browser, tmp_path / "run", episode_length=3) as played:
         page = played.page
         for skill in skills:
-            page.fill("#skill-input", skill)
-            page.press("#skill-input", "Escape")
-            page.press("#skill-input", "Enter")
+            issue(page, skill)
             page.wait_for_function(f"document.getElementById('history').innerText.includes({skill!r})")
         page.click("#finish")
         page.click("#finish-yes")
@@ -270,7 +307,7 @@ def test_every_step_the_page_shows_is_in_the_run_store(browser, tmp_path: Path):
         assert [s.skill for s in steps] == skills
         history = page.locator("#history li code").all_inner_texts()
         assert sorted(history) == sorted(skills)
-        assert page.locator("#history li", has_text="episode 1: new layout").count() == 1  # 3 per episode
+        assert page.locator("#history li", has_text="episode 2: new layout").count() == 1  # 3 per episode
         assert (played.out / "metrics.json").is_file()
         assert played.session.result.metrics["interactions"] == len(skills)
 
@@ -305,10 +342,152 @@ def test_view_follows_a_run_while_it_is_written(browser, tmp_path: Path):
         assert page.is_hidden("#command")  # read-only
         page.fill("#slider", "3")  # the step slider goes back
         page.wait_for_function("Number(document.body.dataset.shown) === 3")
-        assert page.evaluate("document.getElementById('view-top').getAttribute('src')") == "/frames/step00002_top.png"
+        assert page.evaluate("document.getElementById('view-top').getAttribute('src')") == "/views/step00002_top.png"
+        assert "after interaction 3" in page.inner_text("#position-label")  # step 2, the third interaction
+        assert page.locator("#eval-graph g.edge, #eval-graph g.node").count() > 0  # the researcher sees it all
         assert not problems and not offsite(requests)
         page.close()
     app.state.play.close()
+
+
+# --- a study session, start screen to end screen ------------------------------------------------------------
+
+ORACLE_WORDS = ("unique graph", "new graph", "new scene graph", "valuation graph", "eval-graph", "eval-panel")
+"""What the evaluation oracle's feedback looks like on the page: none of it may be in a study's page."""
+ORACLE_FIELDS = ("eval_graph", "unique_eval", "unique_agent", '"new"')
+"""...and in the API's answers to it."""
+
+STUDY = {
+    "novice": ("move(purple cat, B3)", [STACK, "move(yellow block, B3)", "arrange(white heart)"]),
+    "expert": ("move(red round, Z9)", [STACK, "move(red round, C5)", "move(white heart, To The Right Of, red round)"]),
+    "hand": ("hand(green star, 0.62, 0.31)", ["hand(green star, C6, 0)", "hand(red round, 20, 35, 45)"]),
+}
+"""Per mode: an input the parser refuses, then the moves (the novice's second fails: the star covers the block)."""
+
+
+def start_screen(page, mode: str, played: Played) -> None:
+    """The start screen says what the mode's protocol says, and nothing starts before consent is given."""
+    from ive.methods.human import PROTOCOLS
+
+    page.wait_for_selector("#start-screen:not([hidden])")
+    screen = " ".join(page.inner_text("#start-screen").split())
+    protocol = PROTOCOLS[mode]
+    assert protocol.title in screen and " ".join(protocol.instructions[-1].split()) in screen
+    assert f"p-{mode}" in screen and "I agree to take part." in screen and "30 minutes" in screen
+    assert "at most 50 interactions" in screen and "no number to reach" in screen
+    assert ("There is no goal" in screen) == (mode != "expert")
+    assert page.locator("#start-objectives li").count() == (6 if mode == "expert" else 0)
+    page.click("#start-button")  # the consent box is not ticked: nothing starts
+    assert "tick the box" in page.inner_text("#start-errors") and not played.session.channel.state().started
+    page.check("#consent")
+    page.click("#start-button")
+    page.wait_for_selector("#start-screen", state="hidden")
+
+
+def classes(page, selector: str) -> list[str]:
+    return (page.get_attribute(selector, "class") or "").split()
+
+
+def refused_gesture(page, mode: str, played: Played) -> str:
+    """A click (a drag in hand mode) on an empty spot, which the page refuses itself; returns its message."""
+    _, col, row = free_cell(played.session)
+    spot = page_point(page, "top", col, row)
+    if mode == "hand":
+        page.mouse.move(*spot)
+        page.mouse.down()
+        page.mouse.move(spot[0] + 40, spot[1] + 10)
+        page.mouse.up()
+    else:
+        page.mouse.click(*spot)
+    page.wait_for_function("window.ivePlay.refused.length === 1")
+    return page.inner_text("#errors")
+
+
+def result_in_view(page, played: Played, moves: int) -> None:
+    """At 1280x800 the latest move's result is in view without scrolling, right under the skill box, a failure
+    marked where the eye is, and the move has one number in the header, the slider's label and the history."""
+    for selector in ("#view-top", "#view-front", "#outcome", "#skill-input"):
+        box = page.locator(selector).bounding_box()
+        assert box["y"] >= 0 and box["y"] + box["height"] <= 800 and box["x"] + box["width"] <= 1280, selector
+    assert page.evaluate("window.scrollY") == 0
+    under = page.locator("#outcome").bounding_box()["y"] - page.locator("#skill-input").bounding_box()["y"]
+    assert 0 < under < 80
+    counts = page.inner_text("#counts")
+    assert f"{moves} interactions so far" in counts and "budget: at most 50" in counts and "/ 50" not in counts
+    assert f"after interaction {moves}" in page.inner_text("#position-label")
+    assert page.locator("#history li .number").first.inner_text() == str(moves)
+    assert page.locator("#history li").count() == moves + 1  # and the episode's start, which has no number
+
+
+@pytest.mark.parametrize("mode", list(STUDY))
+def test_each_modes_study_session_runs_from_its_start_screen_to_a_thank_you(browser, tmp_path: Path, mode: str):
+    from ive.compare import given_run
+    from ive.methods.human import study_log
+
+    bad, skills = STUDY[mode]
+    options = {"participant": f"p-{mode}", "consent": "I agree to take part.", "time_limit": 30}
+    with playing(browser, tmp_path / mode, mode=mode, viewport=(1280, 800), begin=False, **options) as played:
+        page = played.page
+        start_screen(page, mode, played)
+        assert page.get_attribute("#skill-input", "placeholder").startswith("e.g. hand(" if mode == "hand" else "e.g. ")
+        if mode == "hand":  # its examples are hand moves, on the grid or the top view's axes
+            assert "move(" not in page.inner_text("#selection")
+            assert "hand(green star, C7, 90)" in page.inner_text("#selection")
+        refusal = refused_gesture(page, mode, played)
+        issue(page, bad)
+        page.wait_for_function("document.getElementById('outcome').textContent.includes('not understood')")
+        for index, skill in enumerate(skills, start=1):
+            page.wait_for_timeout(400 if index == 2 else 50)  # the second move is thought over longer
+            issue(page, skill)
+            played.wait_shown(index)
+            step = played.steps()[-1]
+            outcome = page.inner_text("#outcome")
+            assert outcome.startswith(f"Interaction {index}: {skill}") and ("failed (" in outcome) != step.succeeded
+            assert ("bad" in classes(page, "#outcome")) != step.succeeded
+            assert ("failed" in classes(page, "#scene")) != step.succeeded  # the views say so too
+        assert mode != "novice" or not played.steps()[1].succeeded  # a failure was shown
+        result_in_view(page, played, len(skills))
+        assert page.is_visible("#graph-panel") == (mode == "expert")  # the perceived graph: as the protocol says
+        html = page.content()
+        assert not [word for word in ORACLE_WORDS if word in html]
+        answers = played.answer_texts()
+        assert answers and not [name for name in ORACLE_FIELDS if name in answers]
+        page.click("#finish")
+        page.click("#finish-yes")
+        page.wait_for_selector("#end-screen:not([hidden])")
+        end = " ".join(page.inner_text("#end-screen").split())
+        assert "Thank you" in end and f"{len(skills)} interactions" in end and "2 of them not understood" in end
+        assert f"p-{mode}" in end
+        assert played.session.done.wait(10) and played.server.wait(10)  # the server goes, as after `ive play`
+        page.wait_for_timeout(300)
+        assert page.is_visible("#end-screen") and page.inner_text("#status") == "finished"
+        assert "failed" not in classes(page, "#status") and not played.problems
+    with RunStore.open(played.out / "run.sqlite") as store:
+        log = study_log(store)
+    attempts = [e for e in log if e["event"] == "attempt"]
+    assert [a["text"] for a in attempts][1:] == [bad, *skills]
+    gesture, parsed = attempts[:2]
+    assert (
+        not gesture["accepted"]
+        and gesture["errors"] == [refusal]
+        and gesture["via"] == ("drag" if mode == "hand" else "click")
+    )
+    assert not parsed["accepted"] and parsed["errors"] and parsed["cycle"] is None and parsed["via"] == "typed"
+    assert all(a["accepted"] for a in attempts[2:])
+    assert attempts[3]["think_s"] >= 0.35 and all(0 <= a["think_s"] < 30 for a in attempts)  # the page's clock
+    assert log[0]["event"] == "start" and log[0]["consented"] and log[-1]["event"] == "end"
+    assert given_run(played.out)[0] == f"human-{mode}"  # a finished run that `ive compare --runs` takes
+
+
+def test_the_time_limit_is_a_clock_and_ends_on_the_end_screen(browser, tmp_path: Path):
+    with playing(browser, tmp_path / "run", time_limit=0.05) as played:  # 3 s of play
+        page = played.page
+        assert page.is_visible("#clock") and "left" in page.inner_text("#clock")
+        issue(page, STACK)
+        played.wait_shown(1)
+        page.wait_for_selector("#end-screen:not([hidden])", timeout=20_000)
+        assert "time limit" in page.inner_text("#end-reason") and not played.problems
+    assert [s.skill for s in played.steps()] == [STACK]
 
 
 # --- a screenshot check, and a page built to fail it ------------------------------------------------------
@@ -326,17 +505,20 @@ def screenshot_problems(page) -> list[str]:
             problems.append(f"the {view} view shows no table ({table:.0%} of its pixels)")
         if labels < 0.005:
             problems.append(f"the {view} view shows no grid labels ({labels:.2%} yellow)")
-    graph = image_pixels(page, "#agent-graph")
-    for name, colour in (("green star", (51, 166, 64)), ("red round", (217, 41, 41))):
-        if (np.abs(graph - colour).sum(axis=-1) < 30).mean() < 0.002:
-            problems.append(f"the perceived graph shows no {name} node")
+    if not page.is_visible("#agent-graph"):
+        problems.append("the perceived graph is not shown")
+    else:
+        graph = image_pixels(page, "#agent-graph")
+        for name, colour in (("green star", (51, 166, 64)), ("red round", (217, 41, 41))):
+            if (np.abs(graph - colour).sum(axis=-1) < 30).mean() < 0.002:
+                problems.append(f"the perceived graph shows no {name} node")
     if not page.inner_text("#status").strip():
         problems.append("no status")
     return problems
 
 
 def test_the_screenshot_check_passes_on_the_page_and_fails_on_a_broken_one(browser, tmp_path: Path):
-    with playing(browser, tmp_path / "run") as played:
+    with playing(browser, tmp_path / "run", mode="expert") as played:
         assert screenshot_problems(played.page) == []
         broken = browser.new_page(viewport={"width": 1400, "height": 1100})
         broken.route("**/static/play.js", lambda route: route.fulfill(body="start = ;", content_type="text/javascript"))
@@ -345,7 +527,7 @@ def test_the_screenshot_check_passes_on_the_page_and_fails_on_a_broken_one(brows
         problems = screenshot_problems(broken)
         broken.close()
     assert any("no table" in p for p in problems) and any("no grid labels" in p for p in problems)
-    assert any("graph shows no" in p for p in problems) and "no status" in problems
+    assert "the perceived graph is not shown" in problems and "no status" in problems
 
 
 def test_a_screenshot_of_the_page_for_the_readme(browser, tmp_path: Path):
@@ -355,53 +537,12 @@ def test_a_screenshot_of_the_page_for_the_readme(browser, tmp_path: Path):
     target = os.environ.get("IVE_PLAY_SCREENSHOT")
     if not target:
         pytest.skip("set IVE_PLAY_SCREENSHOT=docs/images/play.png to write the README's screenshot")
-    with playing(browser, tmp_path / "run", mode="expert") as played:
+    with playing(browser, tmp_path / "run", mode="expert", viewport=(1280, 800)) as played:
         page = played.page
         for skill in (STACK, "move(red round, To The Left Of, blue ring)", "move(white heart, B3)"):
-            page.fill("#skill-input", skill)
-            page.press("#skill-input", "Escape")
-            page.press("#skill-input", "Enter")
+            issue(page, skill)
             page.wait_for_function("document.getElementById('outcome').textContent.length > 0")
             time.sleep(0.4)
         page.fill("#skill-input", "move(white heart, St")
         page.dispatch_event("#skill-input", "input")
         page.screenshot(path=target, full_page=True)
-
-
-# --- people beside ive and random --------------------------------------------------------------------------
-
-
-def test_a_short_session_in_each_mode_appears_in_a_comparison_table_beside_ive_and_random(browser, tmp_path: Path):
-    from ive.compare import GIVEN, CompareError, compare
-
-    sessions = {
-        "novice": [STACK, "move(red round, B3)", "arrange(white heart)"],
-        "expert": ["move(red round, Stacked On, yellow block)", "move(white heart, C5)", "arrange(blue ring)"],
-        "hand": ["hand(green star, 0.5, 0.1, 0)", "hand(red round, 0.6, -0.3, 45)", "hand(white heart, 0.4, 0.3, 0)"],
-    }
-    runs = []
-    for mode, skills in sessions.items():
-        with playing(browser, tmp_path / f"human-{mode}", mode=mode) as played:
-            for skill in skills:
-                played.page.fill("#skill-input", skill)
-                played.page.press("#skill-input", "Escape")
-                played.page.press("#skill-input", "Enter")
-                played.page.wait_for_function(f"document.getElementById('history').innerText.includes({skill!r})")
-            played.page.click("#finish")
-            played.page.click("#finish-yes")
-            played.session.done.wait(10)
-            assert played.session.result is not None
-        runs.append(played.out)
-    cmp = tmp_path / "cmp"
-    result = compare(["ive", "random"], 1, 3, "vima5", cmp, workers=0, runs=runs, empowerment_states=2)
-    methods = ["ive", "random", "human-novice", "human-expert", "human-hand"]
-    text = result.table_md.read_text()
-    for method in methods:
-        assert f"| {method} | 1 |" in text, text
-    assert {s.method: s.runs for s in result.summaries} == dict.fromkeys(methods, 1)
-    for method in methods[2:]:  # evaluated under every oracle like the rest
-        assert all(s.oracles for s in result.summaries if s.method == method)
-    record = json.loads((cmp / "comparison.json").read_text())
-    assert [j["status"] for j in record["jobs"] if j["method"].startswith("human")] == [GIVEN] * 3
-    with pytest.raises(CompareError, match="cannot be scheduled: give finished sessions with --runs"):
-        compare(["human-novice"], 1, 3, "vima5", tmp_path / "cmp2", workers=0)

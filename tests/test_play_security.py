@@ -112,14 +112,15 @@ FOREIGN = {
 }
 
 
-@pytest.mark.parametrize("path", ["/api/skill", "/api/finish"])
+@pytest.mark.parametrize("path", ["/api/skill", "/api/finish", "/api/start", "/api/rejected"])
 @pytest.mark.parametrize("case", list(FOREIGN))
 def test_another_page_can_neither_drive_nor_end_the_session(played: Served, path: str, case: str):
     headers, status, message = FOREIGN[case]
-    before = played.steps()
-    answer = played.post(path, {"text": STACK}, **headers)
+    before, started = played.steps(), played.session.channel.state().started
+    answer = played.post(path, {"text": STACK, "consented": True, "input": "click", "error": "refused"}, **headers)
     assert answer[0] == status and message in answer[1]["errors"][0], answer
     assert played.steps() == before and played.session.channel.state().status == "waiting"
+    assert played.session.channel.state().started == started  # nor begin the sitting for the person
 
 
 def test_the_pages_own_requests_are_accepted_under_either_loopback_name(played: Served):
@@ -138,7 +139,11 @@ def test_the_pages_own_requests_are_accepted_under_either_loopback_name(played: 
 
 
 @pytest.mark.parametrize("page", ["played", "viewed"])
-@pytest.mark.parametrize("path", ["/", "/api/info", "/api/timeline?after=0&wait=0", "/frames/episode000_start_top.png"])
+@pytest.mark.parametrize(
+    "path",
+    ["/", "/api/info", "/api/timeline?after=0&wait=0", "/frames/episode000_start_top.png",
+     "/views/episode000_start_top.png"],
+)  # fmt: skip
 def test_a_dns_rebinding_page_reads_nothing_of_the_run(page: str, path: str, request):
     served: Served = request.getfixturevalue(page)
     assert served.request("GET", path)[0] == 200  # the page itself reads it
@@ -152,6 +157,8 @@ def test_a_dns_rebinding_page_reads_nothing_of_the_run(page: str, path: str, req
 def test_the_view_page_refuses_another_pages_posts_too(viewed: Served):
     assert viewed.post("/api/locate", {"view": "top", "x": 1, "y": 1}, Content_Type="text/plain")[0] == 415
     assert viewed.post("/api/skill", {"text": STACK}, X_IVE_Token="")[0] == 403
+    assert viewed.post("/api/start", {})[0] == 403
+    assert viewed.post("/api/rejected", {"input": "click", "error": "refused"})[0] == 403
     status, answer = viewed.post("/api/skill", {"text": STACK})
     assert status == 403 and "only watches the run" in answer["errors"][0]
 

@@ -485,7 +485,8 @@ def compare(
         list[Path] | None,
         typer.Option(
             "--runs",
-            help="A finished run directory to include as it is (e.g. a person's `ive play` session); repeat it.",
+            help="A finished run directory to include as it is (e.g. a person's `ive play` session), or a study "
+            "directory (`ive play --study`: its finished sessions, grouped by mode); repeat it.",
         ),
     ] = None,
     oracles: Annotated[
@@ -648,27 +649,41 @@ class _JobProgress:
 
 @app.command("report")
 def report_command(
-    path: Annotated[Path, typer.Argument(help="A run directory (ive explore) or a comparison one (ive compare).")],
+    path: Annotated[
+        Path,
+        typer.Argument(
+            help="A run directory (ive explore), a comparison one (ive compare) or a study (ive play --study)."
+        ),
+    ],
     runs: Annotated[bool, typer.Option(help="For a comparison, also write each run's report and link it.")] = False,
 ) -> None:
-    """Write a self-contained HTML report (metrics, figures, step-by-step timeline) that opens from disk."""
+    """Write a self-contained HTML report (metrics, figures, step-by-step timeline) that opens from disk.
+
+    A study directory (`ive play --study`: STUDY/<mode>/<participant>/) has its table rewritten from the
+    sessions now on disk first, so its report groups every participant by mode."""
+    from ive.compare import CompareError
+    from ive.play.study import is_study, write_study_index
     from ive.report import ReportError, write_report
 
     try:
+        if is_study(path):
+            write_study_index(path)
         typer.echo(str(write_report(path, runs=runs)))
-    except (ReportError, OSError) as error:
+    except (ReportError, CompareError, OSError) as error:
         _fail(str(error))
 
 
 @runs_app.command("steps")
 def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore`.")]) -> None:
-    """Print a run's interactions as JSON lines (step, episode, graphs, poses, skills, outcomes)."""
+    """Print a run's interactions as JSON lines (step, episode, graphs, poses, skills, outcomes; for a person's
+    run, think_s: the seconds they thought before the command whose first interaction this is)."""
     from ive.runs.recorder import STORE_FILE
     from ive.runs.store import RunStore, RunStoreError
 
     try:
         with RunStore.open(run_dir / STORE_FILE) as store:
             steps = list(store.steps())
+            think = {cycle.cycle: cycle.record.get("think_s") for cycle in store.cycles()}
     except RunStoreError as error:
         _fail(str(error))
     except (sqlite3.DatabaseError, ValueError) as error:  # rows that do not read: a damaged store
@@ -684,8 +699,32 @@ def runs_steps(run_dir: Annotated[Path, typer.Argument(help="A run directory wri
             "skills": [step.skill],
             "outcomes": [step.outcome],
             "action": step.action_key,
+            "think_s": think.pop(step.cycle, None),  # once per command: its first interaction
         }
         typer.echo(json.dumps(record))
+
+
+@runs_app.command("attempts")
+def runs_attempts(
+    run_dir: Annotated[Path, typer.Argument(help="A person's run directory written by `ive play`.")],
+) -> None:
+    """Print a person's study log as JSON lines: every attempt (rejected ones with their error, the think time
+    before each, typed or clicked), every start, pause, resume and the end, with seconds of play so far."""
+    from ive.methods.human import study_log
+    from ive.runs.recorder import STORE_FILE
+    from ive.runs.store import RunStore, RunStoreError
+
+    try:
+        with RunStore.open(run_dir / STORE_FILE) as store:
+            events = study_log(store)
+    except RunStoreError as error:
+        _fail(str(error))
+    except (sqlite3.DatabaseError, ValueError) as error:  # rows that do not read: a damaged store
+        _fail(f"{run_dir / STORE_FILE} is damaged: {error}")
+    if not events:
+        _fail(f"{run_dir} holds no study log: it is not a person's session of `ive play` (or it never started)")
+    for event in events:
+        typer.echo(json.dumps(event))
 
 
 @runs_app.command("evaluate")

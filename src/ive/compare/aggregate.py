@@ -2,7 +2,10 @@
 the baselines, read from the run directories; this module knows nothing of how runs are scheduled, tables or figures.
 
 The metrics are those each run wrote to its metrics.json (`ive.runs.summary`); a run without one is
-unfinished and left out of the aggregate.
+unfinished and left out of the aggregate. Runs of different lengths (people finish when they like) are
+compared at an equal budget: the shortest common one, and the paper's first 50 interactions (over the
+runs that have 50), read from the run stores (`ive.runs.summary.metrics_at`); each run's whole length
+is reported beside. People's sessions are grouped by mode (``human-novice``, ...), one per participant.
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from ive.runs.summary import read_metrics
+from ive.runs.config import ConfigError, ExploreConfig
+from ive.runs.recorder import CONFIG_FILE, STORE_FILE
+from ive.runs.store import RunStore, RunStoreError
+from ive.runs.summary import metrics_at, read_metrics
 
 from .jobs import FAILED, RANDOM_METHOD, RL_METHODS, CompareError, JobResult
 
@@ -40,6 +46,15 @@ ORACLE_METRICS: dict[str, str] = {
     "empowerment_sampled": "empowerment (sampled)",
 }
 """What the table reports under every evaluation oracle (`ive runs evaluate`, metrics.json's ``oracles``)."""
+
+BUDGET_METRICS = ("unique_scene_graphs", "state_entropy", "information_gain", "empowerment")
+"""The metrics a run's store gives at any budget; sampled empowerment is of whole runs only."""
+
+PAPER_BUDGET = 50
+"""The paper's second comparison of people with IVE: over the first 50 transitions."""
+
+HUMAN_PREFIX = "human-"
+"""How the methods of people's sessions are named (``human-novice``, ``human-expert``, ``human-hand``)."""
 
 COSTS: dict[str, str] = {
     "model_calls": "model calls",
@@ -69,10 +84,25 @@ class Stat:
 
 
 @dataclass(frozen=True)
-class MethodSummary:
-    """One method over its finished seeds: the metrics, their ratios to the baselines, costs and curves.
+class BudgetStats:
+    """A method's runs over their first `interactions` interactions: the metrics (mean ± sd over the runs
+    that have that many; each `Stat.n` says how many) and how many runs were too short for it (`short`)."""
 
-    `ratios[reference][metric]` is the ratio of means (None when the reference's mean is 0 or missing).
+    interactions: int
+    metrics: Mapping[str, Stat]
+    short: int = 0
+
+
+@dataclass(frozen=True)
+class MethodSummary:
+    """One method over its finished seeds (a person's mode: over its participants): the metrics, their ratios
+    to the baselines, costs and curves.
+
+    `metrics` are at `budget` interactions when the comparison's runs differ in length (None: every run has
+    the same length, and `metrics` are of the whole runs, as `whole` always is); `budgets` holds the further
+    budgets compared (the paper's first 50). `lengths` are the runs' interactions, `interactions` their mean
+    ± sd. `ratios[reference][metric]` is the ratio of means at the same budget (None when the reference's mean
+    is 0 or missing).
     """
 
     method: str
@@ -84,10 +114,21 @@ class MethodSummary:
     entropy_curves: tuple[tuple[float, ...], ...]
     oracles: Mapping[str, Mapping[str, Stat]] = field(default_factory=dict)
     oracle_growth: Mapping[str, tuple[tuple[float, ...], ...]] = field(default_factory=dict)
+    interactions: Stat = Stat(None, None, 0)
+    budget: int | None = None
+    whole: Mapping[str, Stat] = field(default_factory=dict)
+    budgets: tuple[BudgetStats, ...] = ()
+    participants: tuple[str, ...] = ()
+    lengths: tuple[int, ...] = ()
 
     @property
     def runs(self) -> int:
         return len(self.seeds)
+
+    @property
+    def people(self) -> bool:
+        """Whether the runs are people's sessions (n counts participants, not seeds)."""
+        return self.method.startswith(HUMAN_PREFIX)
 
 
 @dataclass(frozen=True)
@@ -171,25 +212,96 @@ def summarize_metrics(
     runs: Sequence[tuple[str, int, Path]], metrics: Mapping[Path, Mapping[str, Any]], methods: Sequence[str]
 ) -> list[MethodSummary]:
     """`summarize_runs` from metrics already read (`load_run_metrics`): runs missing from `metrics` are unfinished,
-    and so are runs that stopped at a limit of their model calls (``stopped``): neither is aggregated."""
-    by_method: dict[str, list[tuple[int, Mapping[str, Any]]]] = {m: [] for m in methods}
+    and so are runs that stopped at a limit of their model calls (``stopped``): neither is aggregated.
+
+    When the runs differ in length, every method is compared at the shortest run's budget (`metrics`), and
+    also over the paper's first 50 interactions where some run is longer (`budgets`), each read from the run
+    stores; `whole` keeps each run at its own length."""
+    by_method: dict[str, list[tuple[int, Mapping[str, Any], Path]]] = {m: [] for m in methods}
     for method, seed, run_dir in runs:
         if Path(run_dir) in metrics and not metrics[Path(run_dir)].get("stopped"):
-            by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)]))
+            by_method.setdefault(method, []).append((seed, metrics[Path(run_dir)], Path(run_dir)))
+    lengths = [_length(r) for records in by_method.values() for _, r, _ in records]
+    budget = min(lengths) if len(set(lengths)) > 1 else None
+    people = any(m.startswith(HUMAN_PREFIX) and records for m, records in by_method.items())
+    longer = bool(lengths) and max(lengths) > PAPER_BUDGET and budget != PAPER_BUDGET
+    extra = [PAPER_BUDGET] if longer and (people or budget is not None) else []
+    reader = _BudgetReader()
     summaries = []
     for method, records in by_method.items():
         records.sort(key=lambda item: item[0])
-        values = [r for _, r in records]
-        stats = {key: Stat.of(metric_value(r, key) for r in values) for key in METRICS}
+        values = [r for _, r, _ in records]
+        whole = {key: Stat.of(metric_value(r, key) for r in values) for key in METRICS}
+        stats = whole if budget is None else at_budget(records, budget, reader).metrics
         costs = {key: Stat.of(r.get(key) for r in values) for key in COSTS}
         growth = tuple(tuple(float(x) for x in r.get("growth_curve", [])) for r in values)
         entropy = tuple(tuple(float(x) for x in r.get("entropy_curve", [])) for r in values)
         oracles, oracle_growth = _by_oracle(values)
-        seeds = tuple(s for s, _ in records)
-        summaries.append(MethodSummary(method, seeds, stats, costs, {}, growth, entropy, oracles, oracle_growth))
+        seeds = tuple(s for s, _, _ in records)
+        summaries.append(
+            MethodSummary(
+                method, seeds, stats, costs, {}, growth, entropy, oracles, oracle_growth,
+                interactions=Stat.of(_length(r) for r in values),
+                budget=budget,
+                whole=whole,
+                budgets=tuple(at_budget(records, b, reader) for b in extra),
+                participants=tuple(_participant(d) for _, _, d in records) if method.startswith(HUMAN_PREFIX) else (),
+                lengths=tuple(_length(r) for r in values),
+            )
+        )  # fmt: skip
     by_name = {s.method: s for s in summaries}
     references = [by_name[method] for method in references_of(summaries)]
     return [replace(s, ratios={ref.method: _ratios(s, ref) for ref in references}) for s in summaries]
+
+
+def at_budget(
+    records: Sequence[tuple[int, Mapping[str, Any], Path]], interactions: int, reader: _BudgetReader | None = None
+) -> BudgetStats:
+    """The metrics of runs (seed, metrics.json, directory) over their first `interactions` interactions: a run
+    of exactly that length as its metrics.json has it, a longer one read from its store, a shorter one left
+    out (`BudgetStats.short`). Sampled empowerment is of whole runs and is not given at a budget."""
+    reader = reader or _BudgetReader()
+    values = []
+    short = 0
+    for _, record, run_dir in records:
+        length = _length(record)
+        if length < interactions:
+            short += 1
+        else:
+            values.append(record if length == interactions else reader(run_dir, interactions))
+    stats = {key: Stat.of(metric_value(v, key) if key in BUDGET_METRICS else None for v in values) for key in METRICS}
+    return BudgetStats(interactions, stats, short)
+
+
+class _BudgetReader:
+    """`metrics_at` of a run directory's store, read once per (run, budget); {} for a store that does not read."""
+
+    def __init__(self) -> None:
+        self._read: dict[tuple[Path, int], Mapping[str, Any]] = {}
+
+    def __call__(self, run_dir: Path, interactions: int) -> Mapping[str, Any]:
+        key = (Path(run_dir), interactions)
+        if key not in self._read:
+            try:
+                with RunStore.open(Path(run_dir) / STORE_FILE) as store:
+                    self._read[key] = metrics_at(store, interactions)
+            except (RunStoreError, ValueError):
+                self._read[key] = {}
+        return self._read[key]
+
+
+def _length(record: Mapping[str, Any]) -> int:
+    value = record.get("interactions")
+    return int(value) if isinstance(value, int | float) and not isinstance(value, bool) else 0
+
+
+def _participant(run_dir: Path) -> str:
+    """The participant id a person's session recorded (its config's), else the directory's name."""
+    try:
+        agent = ExploreConfig.load(Path(run_dir) / CONFIG_FILE).agent
+    except ConfigError:
+        return Path(run_dir).name
+    return getattr(agent, "participant", "") or Path(run_dir).name
 
 
 def metric_value(metrics: Mapping[str, Any], key: str, oracle: str | None = None) -> float | None:

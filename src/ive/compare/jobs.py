@@ -23,6 +23,7 @@ from typing import Any
 
 from ive.methods import check_config, config_for, explore, get_method, parse_method, resume
 from ive.methods.evaluate import evaluate
+from ive.methods.human import HUMAN_MODES
 from ive.runs.config import AgentConfig, ConfigError, ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
 from ive.runs.store import RunStore, RunStoreError
@@ -269,13 +270,23 @@ def run_job(job: Job, report: OnJobUpdate | None = None) -> JobResult:
     return JobResult(job.method, job.seed, job.out, status, error, seconds, archive)
 
 
+DEMO_MARK = " (demo)"
+"""What a comparison adds to the method of a person's session that saw the evaluation oracle's feedback
+(`HumanAgent.shown` ``demo``): it is reported apart, never among the study's participants."""
+
+
 def given_run(path: Path) -> tuple[str, int, Path]:
     """A finished run a comparison is given by its directory (a person's session, or any finished run):
-    its method (as its store records it), seed and absolute directory. CompareError when it is not
-    finished: no metrics.json, or fewer interactions than its budget and no end recorded (`ended` meta,
-    which a session that may stop early writes when it ends)."""
+    its method (as its store records it; a person's demo session is marked `DEMO_MARK`), seed and absolute
+    directory. CompareError when it is not finished: no metrics.json, or fewer interactions than its budget
+    and no end recorded (`ended` meta, which a session that may stop early writes when it ends)."""
     path = Path(path).resolve()
     metrics = read_metrics(path)
+    if not (path / STORE_FILE).is_file() and study_sessions(path):
+        raise CompareError(
+            f"{path} is a study directory ({len(study_sessions(path))} sessions in <mode>/<participant>/), not one "
+            "run: `given_runs` (as `ive compare --runs`) takes its finished sessions, `ive report` shows them"
+        )
     if not (path / STORE_FILE).is_file() or metrics is None:
         raise CompareError(f"{path} holds no finished run (no run store or no metrics.json)")
     try:
@@ -290,7 +301,39 @@ def given_run(path: Path) -> tuple[str, int, Path]:
             f"{path} stopped at {metrics.get('interactions')} of {config.steps} interactions and was not ended: "
             "finish it first (`ive play --resume DIR` for a person's session, `ive explore --resume DIR` otherwise)"
         )
+    if getattr(config.agent, "kind", "") == "human" and getattr(config.agent, "shown", "study") == "demo":
+        method += DEMO_MARK
     return method, config.seed, path
+
+
+def study_sessions(path: Path) -> list[Path]:
+    """The sessions of a study directory, ``path/<mode>/<participant>/`` each holding a run store (the layout
+    `ive play --study` writes), ordered by mode, then participant; of one mode's folder (``path`` named
+    ``novice``, ``expert`` or ``hand``), its participants; empty when `path` is neither."""
+    path = Path(path)
+    if path.name in HUMAN_MODES and not (path / STORE_FILE).is_file():
+        return sorted(run.parent for run in path.glob(f"*/{STORE_FILE}"))
+    return [run.parent for mode in HUMAN_MODES for run in sorted((path / mode).glob(f"*/{STORE_FILE}"))]
+
+
+def given_runs(paths: Sequence[Path]) -> tuple[list[tuple[str, int, Path]], list[dict[str, str]]]:
+    """The finished runs `paths` name: a run directory is one (`given_run`: CompareError when it is not
+    finished), a study directory is each of its finished sessions. Returns the runs and the study's sessions
+    left out, each ``{"dir", "why"}`` (a session paused and not ended, say), for the table to list."""
+    runs: list[tuple[str, int, Path]] = []
+    left_out: list[dict[str, str]] = []
+    for path in paths:
+        sessions = study_sessions(path) if not (Path(path) / STORE_FILE).is_file() else []
+        if not sessions:
+            runs.append(given_run(path))
+            continue
+        for session in sessions:
+            try:
+                runs.append(given_run(session))
+            except CompareError as error:
+                why = str(error).removeprefix(str(session.resolve())).strip()
+                left_out.append({"dir": str(session.resolve()), "why": why})
+    return runs, left_out
 
 
 def needs_evaluation(job: Job) -> bool:

@@ -28,7 +28,7 @@ from .jobs import (
     JobUpdate,
     OnJobUpdate,
     evaluate_once,
-    given_run,
+    given_runs,
     needs_evaluation,
     partial_archive,
     plan_jobs,
@@ -68,7 +68,9 @@ def compare(
     states (0: none), in its own job (`ive.methods.evaluate`). A failed job is recorded in
     `out/comparison.json` with its error and leaves the other jobs be. `runs` are finished run
     directories taken as they are beside the methods' jobs (people's sessions of `ive play`, say;
-    `given_run`), evaluated under every oracle like the rest.
+    `given_run`), evaluated under every oracle like the rest; a study directory
+    (``STUDY/<mode>/<participant>/``, `ive play --study`) or one mode's folder of it stands for its
+    finished sessions, and those not finished are listed in the table as left out.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
         raise CompareError(f"--workers must be 0 (every job in this process) or more, got {workers!r}")
@@ -76,7 +78,7 @@ def compare(
         out = check_out(out)
     except ConfigError as error:
         raise CompareError(str(error)) from None
-    given = [given_run(path) for path in runs]
+    given, left_out = given_runs(runs)
     jobs = plan_jobs(methods, seeds, steps, preset, out, save_frames, episode_length, options, rl_pretrain_steps)
     if oracles:
         jobs = [replace(job, evaluate=empowerment_states) for job in jobs]
@@ -94,6 +96,8 @@ def compare(
         "backend": "ray" if use_ray else "in-process" if workers <= 0 else f"process pool of {workers}",
         "started": _now(),
     }
+    if left_out:
+        header["left_out"] = left_out
     dirs = {(job.method, job.seed): job for job in jobs}
 
     def write(results: list[JobResult]) -> None:

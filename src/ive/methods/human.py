@@ -15,6 +15,13 @@ ends the session, the store's meta ``ended`` records how many interactions it ha
 are written as for any run. A session whose server stops (`pause`) or is killed keeps everything
 recorded and continues with `ive.methods.resume`, which puts the world back as it was left.
 
+A session is a study's sitting (`StudyProtocol`, one per mode: what the participant is told and shown).
+Beside the interactions it records what a study needs in a `StudyLog`: every attempt, rejected inputs
+with the parser's errors, the think time before each command, the sittings' starts, pauses, resumes and
+the end. The config says what the page showed (`HumanAgent.shown`: ``study``, nothing computed by an
+evaluation oracle; ``demo``, everything), who sat (a pseudonymous `participant`), the consent line, the
+time limit and the size of the views the person sees (`image_size`; perception keeps the world's own).
+
 A session finds its channel by run directory (`attach_channel(out)` before `explore(config, out)`):
 without one (say `ive compare` asked to run a human method) it raises `RunError` at once rather than
 wait for a person who is not there.
@@ -25,8 +32,11 @@ from __future__ import annotations
 import dataclasses
 import math
 import queue
+import re
+import secrets
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -44,8 +54,17 @@ from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_worl
 from ive.runs.store import RunStore
 from ive.scene.graph import NEAR, STACKED_ON, SceneGraph
 from ive.tools import PAPER_TOOLS, ActionTools, known_tools, tool_box
-from ive.tools.skills import NumberParam, ObjectParam, ParsedSkills, Skill, ToolRegistry, ToolSpec
-from ive.world import GRID_COLUMNS, GRID_ROWS, GroundTruth, Observation, Workspace
+from ive.tools.skills import CellParam, NumberParam, ObjectParam, ParsedSkills, Skill, ToolRegistry, ToolSpec
+from ive.world import (
+    GRID_COLUMNS,
+    GRID_ROWS,
+    GroundTruth,
+    Observation,
+    RendersViews,
+    Workspace,
+    check_image_size,
+    resize_view,
+)
 
 from .loop import action_key, outcome_record
 from .registry import Method, RunContext, register_method
@@ -64,6 +83,93 @@ ENDED_META = "ended"
 HUMAN_SOURCE = "human"
 """The ``source`` of a human session's cycle records (one cycle per command)."""
 
+SHOWN = ("study", "demo")
+"""What the page shows a person: ``study``, what the agent sees (the views, the grid, the tools, their own
+history, the perceived graph where the mode's protocol says so) and nothing an evaluation oracle computes;
+``demo``, everything (unique-graph counts, new-graph tags, the evaluation graph): not comparable."""
+
+VIEW_SIZE = (256, 512)
+"""The default size (height, width) of the views a person is shown: twice the simulator's 128 x 256."""
+
+STUDY_LOG_META = "study_log"
+"""The store's meta key counting a session's study events; event k is at ``study_log/0000k`` (`StudyLog`)."""
+
+MAX_THINK_S = 24 * 3600.0
+"""The longest think time taken from the page (s); anything else is not a think time."""
+
+VIA = ("typed", "click", "drag")
+"""How a person's command was made on the page: typed in the skill box, by clicks on the views, by a drag."""
+
+_PARTICIPANT = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,39}")
+
+
+def new_participant() -> str:
+    """A pseudonymous participant id, ``p-`` and six random hex digits (``p-3fa9c1``)."""
+    return f"p-{secrets.token_hex(3)}"
+
+
+@dataclass(frozen=True)
+class StudyProtocol:
+    """What a participant in one mode is told on the start screen and shown while playing: the paper's three
+    human baselines written down (Expert: explicit objectives, the action tools; Novice: the action tools, no
+    instructions beyond "interact freely"; Moved by hand: objects moved directly).
+
+    Attributes:
+        mode: the mode (`HUMAN_MODES`).
+        title: the start screen's heading.
+        instructions: the start screen's paragraphs (the expert's objectives follow them).
+        perceived_graph: whether the robot's perceived scene graph is on the page in a study session
+            (the expert's objectives are judged on it, so the expert sees it; the others do not).
+    """
+
+    mode: str
+    title: str
+    instructions: tuple[str, ...]
+    perceived_graph: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "instructions": list(self.instructions)}
+
+
+PROTOCOLS: dict[str, StudyProtocol] = {
+    "novice": StudyProtocol(
+        "novice",
+        "Explore the table with the robot",
+        (
+            "The robot moves one object at a time. Tell it what to do by typing a skill (Tab completes the "
+            "words) or by clicking: first an object, then another object and a relation, or a free spot of "
+            "the table.",
+            "There is no goal: interact freely, as you like, for as long as you like.",
+        ),
+        perceived_graph=False,
+    ),
+    "expert": StudyProtocol(
+        "expert",
+        "Reach the objectives with the robot",
+        (
+            "The robot moves one object at a time. Tell it what to do by typing a skill (Tab completes the "
+            "words) or by clicking: first an object, then another object and a relation, or a free spot of "
+            "the table.",
+            "Your objectives are listed below and beside the views. One is ticked when one of your moves makes "
+            "it hold as the robot perceives the scene (its scene graph is shown). Reach as many as you can, in "
+            "any order; then go on exploring if you like.",
+        ),
+        perceived_graph=True,
+    ),
+    "hand": StudyProtocol(
+        "hand",
+        "Move the objects by hand",
+        (
+            "There is no robot: you move the objects yourself. Press on an object in either view, drag it to "
+            "where it should go and let go; it is lifted, carried, turned by the angle under 'turn by' and put "
+            "down there. You can also type hand(object, CELL, DEGREES), e.g. hand(green star, C7, 90).",
+            "There is no goal: interact freely, as you like, for as long as you like.",
+        ),
+        perceived_graph=False,
+    ),
+}
+"""The protocol of each mode (`StudyProtocol`); docs/play.md writes it down for researchers."""
+
 
 class Paused(RunError):
     """A human session paused before it recorded anything: there is nothing to summarise, and nothing lost."""
@@ -72,12 +178,19 @@ class Paused(RunError):
 @register_agent_config
 @dataclass(frozen=True)
 class HumanAgent(AgentConfig):
-    """A person exploring at the browser page (`ive play`).
+    """A person exploring at the browser page (`ive play`), and the study protocol of the sitting.
 
     Attributes:
-        mode: ``novice``, ``expert`` or ``hand`` (`HUMAN_MODES`).
+        mode: ``novice``, ``expert`` or ``hand`` (`HUMAN_MODES`; `PROTOCOLS` says what each is told).
         objectives_seed: seeds the expert's objectives (`objectives_for`).
         tools: the action tools a novice or an expert may use, by name (`ive.tools.known_tools`).
+        shown: ``study`` (the agent's view of the world and nothing an evaluation oracle computes) or
+            ``demo`` (everything); `SHOWN`. A comparison marks demo sessions.
+        participant: the pseudonymous participant id (`new_participant` makes one), or empty.
+        consent: a line the participant must agree to before starting (empty: none asked).
+        time_limit: minutes of play the participant has (None: no limit; the budget still caps it).
+        image_size: (height, width) of the views the person is shown, rendered by the world at that size
+            (as `--image-size` does for a model); perception and the tools keep the world's own size.
     """
 
     kind: ClassVar[str] = "human"
@@ -85,6 +198,11 @@ class HumanAgent(AgentConfig):
     mode: str = "novice"
     objectives_seed: int = 0
     tools: tuple[str, ...] = PAPER_TOOLS
+    shown: str = "study"
+    participant: str = ""
+    consent: str = ""
+    time_limit: float | None = None
+    image_size: tuple[int, int] = VIEW_SIZE
 
     def __post_init__(self) -> None:
         if self.mode not in HUMAN_MODES:
@@ -92,6 +210,33 @@ class HumanAgent(AgentConfig):
         check_count("objectives_seed", self.objectives_seed, 0, 2**32 - 1)
         if not self.tools or not all(isinstance(t, str) for t in self.tools):
             raise ConfigError(f"tools must name at least one tool, got {self.tools!r}")
+        if self.shown not in SHOWN:
+            raise ConfigError(f"shown must be one of {', '.join(SHOWN)}; got {self.shown!r}")
+        if not isinstance(self.participant, str) or (self.participant and not _PARTICIPANT.fullmatch(self.participant)):
+            raise ConfigError(
+                "participant must be a pseudonymous id of letters, digits, '.', '_' or '-' (at most 40, "
+                f"e.g. p-3fa9c1), got {self.participant!r}"
+            )
+        if not isinstance(self.consent, str) or len(self.consent) > 2000 or "\n" in self.consent:
+            raise ConfigError(f"consent must be one line of at most 2000 characters, got {self.consent[:60]!r}")
+        limit = self.time_limit
+        if limit is not None and (
+            isinstance(limit, bool) or not isinstance(limit, int | float) or not 0 < limit <= 24 * 60
+        ):
+            raise ConfigError(f"time_limit must be minutes in (0, 1440] or none, got {limit!r}")
+        try:
+            object.__setattr__(self, "image_size", check_image_size(self.image_size))
+        except ValueError as error:
+            raise ConfigError(f"image_size: {error}") from None
+
+    @classmethod
+    def upgrade(cls, record: dict[str, Any]) -> dict[str, Any]:
+        """A session recorded before study mode showed the evaluation oracle's feedback: it was a demo."""
+        return {"shown": "demo", **record}
+
+    @property
+    def protocol(self) -> StudyProtocol:
+        return PROTOCOLS[self.mode]
 
     def check(self, given: frozenset[str] = frozenset()) -> None:
         """Checked before a run starts: the tools exist (unless a tool box is ``given``)."""
@@ -104,23 +249,57 @@ class HumanAgent(AgentConfig):
 
 
 def hand_tools(workspace: Workspace) -> ToolRegistry:
-    """The one skill form of a hand: ``hand(obj_a, X, Y, DEGREES)``, X and Y within `workspace` (m)."""
-    spec = ToolSpec(
+    """The skill forms of a hand, in the words the views show (never metres along the workspace's axes):
+
+    - ``hand(obj_a, CELL, DEGREES)``: put the object down at the centre of a grid cell, turned DEGREES;
+    - ``hand(obj_a, X, Y, DEGREES)``: put it down X cm right of the grid's left edge and Y cm down from its
+      top edge, as the top view shows them (x to the right, y down, as in any image; a cell is 10 cm).
+    """
+    across, down = _table_cm(workspace)
+    degrees = NumberParam("DEGREES", -180.0, 180.0)
+    cell = ToolSpec(
+        name="hand_cell",
+        verb="hand",
+        params=(ObjectParam("obj_a"), CellParam("CELL"), degrees),
+        description=(
+            "Moves an object by hand, no robot: lifted, carried over the centre of CELL, turned DEGREES, "
+            "lowered until it touches, let go.",
+        ),
+        example=("green star", "C7", "90"),
+    )
+    point = ToolSpec(
         name="hand",
         verb="hand",
-        params=(
-            ObjectParam("obj_a"),
-            NumberParam("X", workspace.x_min, workspace.x_max),
-            NumberParam("Y", workspace.y_min, workspace.y_max),
-            NumberParam("DEGREES", -180.0, 180.0),
-        ),
+        params=(ObjectParam("obj_a"), NumberParam("X", 0.0, across), NumberParam("Y", 0.0, down), degrees),
         description=(
-            "Moves an object by hand, no robot: lifted, carried over the point (X, Y) m of the workspace, "
-            "turned DEGREES about z, lowered until it touches, let go.",
+            f"The same at a point of the top view: X cm to the right of the grid's left edge (0-{across:g}), "
+            f"Y cm down from its top edge (0-{down:g}); a grid cell is {100 * workspace.cell_size[1]:g} cm.",
         ),
-        example=("green star", "0.5", "0.2", "0"),
+        example=("green star", "62.5", "31", "0"),
     )
-    return ToolRegistry([spec])
+    return ToolRegistry([cell, point])
+
+
+def _table_cm(workspace: Workspace) -> tuple[float, float]:
+    """The grid's width (left to right in the top view) and height (top to bottom), in cm."""
+    return round(100 * (workspace.y_max - workspace.y_min), 6), round(100 * (workspace.x_max - workspace.x_min), 6)
+
+
+def hand_target(skill: Skill, workspace: Workspace) -> tuple[float, float, float]:
+    """Where a hand skill puts its object: workspace (x, y) metres and the turn in degrees.
+
+    The top view's x (to the right) runs along the workspace's y, its y (down) along the workspace's x."""
+    if skill.tool == "hand_cell":
+        cell, degrees = skill.args
+        x, y = workspace.cell_center(cell)
+        return x, y, float(degrees)
+    right, down, degrees = (float(v) for v in skill.args)
+    return workspace.x_min + down / 100, workspace.y_min + right / 100, degrees
+
+
+def hand_point(x: float, y: float, workspace: Workspace) -> tuple[float, float]:
+    """The workspace point (`x`, `y`) m as the (X, Y) cm a typed ``hand(obj_a, X, Y, DEGREES)`` takes."""
+    return round(100 * (y - workspace.y_min), 1), round(100 * (x - workspace.x_min), 1)
 
 
 def hand_outcome(obj: str, picked_at: Sequence[float], result: Any) -> dict[str, Any]:
@@ -236,6 +415,62 @@ class ObjectiveStatus:
         return {**self.objective.to_dict(), "reached": self.reached, "holds": self.holds}
 
 
+# --- what a study records beside the interactions ----------------------------------------------------
+
+
+class StudyLog:
+    """A session's study events in its run store, in order: ``start`` and ``resume`` (a sitting begins: the
+    participant, what is shown, consent), ``attempt`` (every command: its text, how it was made (`VIA`),
+    whether it was taken, the parser's errors when not, the think time before it, the cycle and interactions
+    it made; also the clicks and drags the page refused itself, with what it told the person), ``pause`` (the
+    server stopped) and ``end``. Each event carries ``at`` (UTC) and ``active_s`` (seconds of play so far,
+    over every sitting). One meta row per event, so the 400th costs what the first did."""
+
+    def __init__(self, store: RunStore) -> None:
+        self.store = store
+        self.count = int(store.get_meta(STUDY_LOG_META, 0) or 0)
+
+    def append(self, event: str, **fields: Any) -> dict[str, Any]:
+        record = {"event": event, "at": datetime.now(UTC).isoformat(timespec="milliseconds"), **fields}
+        self.store.set_meta(f"{STUDY_LOG_META}/{self.count:05d}", record)
+        self.count += 1
+        self.store.set_meta(STUDY_LOG_META, self.count)
+        return record
+
+    def events(self) -> list[dict[str, Any]]:
+        return study_log(self.store)
+
+
+def study_log(store: RunStore) -> list[dict[str, Any]]:
+    """Every study event of the person's run in `store` (`StudyLog`), oldest first; empty for an agent's run."""
+    count = int(store.get_meta(STUDY_LOG_META, 0) or 0)
+    events = (store.get_meta(f"{STUDY_LOG_META}/{i:05d}") for i in range(count))
+    return [e for e in events if isinstance(e, dict)]
+
+
+def study_counts(events: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """What the end screen says was recorded: attempts, rejected ones, sittings, pauses, seconds of play."""
+    attempts = [e for e in events if e.get("event") == "attempt"]
+    return {
+        "attempts": len(attempts),
+        "rejected": sum(1 for e in attempts if not e.get("accepted")),
+        "sittings": sum(1 for e in events if e.get("event") in ("start", "resume")),
+        "pauses": sum(1 for e in events if e.get("event") == "pause"),
+        "active_s": float(events[-1].get("active_s", 0.0)) if events else 0.0,
+    }
+
+
+def _via(value: Any) -> str | None:
+    return value if isinstance(value, str) and value in VIA else None
+
+
+def think_seconds(value: Any) -> float | None:
+    """A think time the page measured (s), or None when it is not one (not a number, negative, over a day)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return None
+    return float(value) if 0 <= value <= MAX_THINK_S else None
+
+
 # --- the channel between a page and a session ------------------------------------------------------
 
 
@@ -266,13 +501,18 @@ class HumanState:
 
     Attributes:
         version: grows with every publication.
-        status: ``waiting`` (for a command), ``executing``, ``finished`` (the person ended it, or the
-            budget is spent), ``paused`` (the server stopped; resume continues) or ``failed``.
+        status: ``waiting`` (for a command), ``executing``, ``finished`` (the person ended it, the budget
+            is spent or the time is up), ``paused`` (the server stopped; resume continues) or ``failed``.
         steps_done, cap, episode: interactions recorded, the run's budget, the episode now.
         mode: the session's mode (`HUMAN_MODES`).
         observation: the latest camera views (for the page to find what a click falls on).
         objectives: the expert's objectives with their status (empty in other modes).
-        message: what went wrong, for ``failed``.
+        message: what went wrong, for ``failed``; why it ended, for ``finished``.
+        started: the participant has begun this sitting (the start screen is behind them).
+        time_left: seconds of play left under the time limit (None: no limit).
+        display: the latest scenes at the size the person is shown (`HumanAgent.image_size`), by frame
+            stem (``step00012``, ``episode001_start``), then view name: RGB arrays.
+        record: what the study has recorded so far (`study_counts`, and the participant).
     """
 
     version: int
@@ -284,20 +524,32 @@ class HumanState:
     observation: Observation | None = field(default=None, repr=False)
     objectives: tuple[ObjectiveStatus, ...] = ()
     message: str = ""
+    started: bool = False
+    time_left: float | None = None
+    display: Mapping[str, Mapping[str, np.ndarray]] = field(default_factory=dict, repr=False)
+    record: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass
 class _Pending:
-    kind: str  # "skill", "finish" or "pause"
+    kind: str  # "skill", "rejected", "start", "finish" or "pause"
     text: str = ""
     reply: Future = field(default_factory=Future)
+    think_s: float | None = None
+    consented: bool = False
+    via: str | None = None
+    error: str = ""
 
 
 class HumanChannel:
     """Thread-safe: a server's thread submits a person's commands, the session's thread takes them in
     order and publishes its state after each.
 
-    - ``submit(text)``, ``finish()``: wait for the session's `CommandReply`.
+    - ``start(consented)``: begin the sitting (the start screen's button); a skill begins it too, unless
+      the run asks for consent.
+    - ``submit(text, think_s=..., via=...)``, ``finish()``: wait for the session's `CommandReply`.
+    - ``reject(text, error, ...)``: record an input the page refused itself (a click off the grid, a drag of
+      nothing), so a study has every attempt, not only those that reached the parser.
     - ``pause()``: ask the session to stop taking commands (a server shutting down), without waiting.
     - ``state()`` / ``wait(version, timeout)``: the latest `HumanState`, at once or once it is newer.
     """
@@ -310,9 +562,25 @@ class HumanChannel:
 
     # --- the server's side -------------------------------------------------------------------------
 
-    def submit(self, text: str, timeout: float = 60.0) -> CommandReply:
-        """Execute the skill text `text` (one or more skills) and wait for what became of it."""
-        return self._ask(_Pending("skill", text), timeout)
+    def start(self, consented: bool = False, timeout: float = 60.0) -> CommandReply:
+        """Begin this sitting: the clock of the time limit runs, think times count from here."""
+        return self._ask(_Pending("start", consented=bool(consented)), timeout)
+
+    def submit(
+        self, text: str, timeout: float = 60.0, think_s: float | None = None, via: str | None = None
+    ) -> CommandReply:
+        """Execute the skill text `text` (one or more skills) and wait for what became of it; `think_s` is
+        the think time the page measured before it (from the scene on screen to the command), `via` how it
+        was made (`VIA`; anything else is not recorded)."""
+        return self._ask(_Pending("skill", text, think_s=think_seconds(think_s), via=_via(via)), timeout)
+
+    def reject(
+        self, text: str, error: str, timeout: float = 60.0, think_s: float | None = None, via: str | None = None
+    ) -> CommandReply:
+        """Record an attempt the page refused before it became a skill (`text`: what the person did, `error`:
+        what the page told them); nothing is executed. The reply is not accepted and repeats `error`."""
+        pending = _Pending("rejected", text, think_s=think_seconds(think_s), via=_via(via), error=error)
+        return self._ask(pending, timeout)
 
     def finish(self, timeout: float = 60.0) -> CommandReply:
         """End the session here: the run is complete with the interactions it has."""
@@ -374,7 +642,9 @@ class HumanChannel:
                 pending.reply.set_result(CommandReply(False, (f"the session is {status}",)))
         with self._changed:
             last = self._state or HumanState(0, status, 0, 0, 0, "")
-            self._state = dataclasses.replace(last, version=last.version + 1, status=status, message=message)
+            self._state = dataclasses.replace(
+                last, version=last.version + 1, status=status, message=message or last.message
+            )
             self._changed.notify_all()
 
 
@@ -409,6 +679,9 @@ def ended(store: RunStore) -> dict[str, Any] | None:
 
 
 # --- the session --------------------------------------------------------------------------------
+
+DISPLAY_KEPT = 8
+"""How many of the latest scenes a session keeps at the person's view size (`HumanState.display`)."""
 
 
 class HumanSession:
@@ -446,8 +719,14 @@ class HumanSession:
         self.reached: set[int] = set()
         self.holding: set[int] = set()
         self.graph: SceneGraph | None = None
+        self.log = StudyLog(self.store)
+        self.counts = study_counts(self.log.events())
+        self.sitting_began: float | None = None  # monotonic, when this sitting started
+        self.ready_at = time.monotonic()  # when the session last began waiting for a command
+        self.display: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._version = 0
         self._status = "waiting"
+        self._message = ""
 
     def __enter__(self) -> HumanSession:
         return self
@@ -477,10 +756,55 @@ class HumanSession:
         if self.store.get_meta(ENDED_META) is not None:
             self.store.set_meta(ENDED_META, None)  # playing on: the run is open again
 
+    # --- the study's clock ---------------------------------------------------------------------------
+
+    def active_s(self) -> float:
+        """Seconds of play over every sitting: the earlier ones as the log has them, and this one so far."""
+        now = time.monotonic() - self.sitting_began if self.sitting_began is not None else 0.0
+        return float(self.counts["active_s"]) + now
+
+    def time_left(self) -> float | None:
+        """Seconds left under the time limit (None: no limit)."""
+        if self.agent.time_limit is None:
+            return None
+        return self.agent.time_limit * 60.0 - self.active_s()
+
+    def _log(self, event: str, **fields: Any) -> None:
+        self.log.append(event, active_s=round(self.active_s(), 3), **fields)
+        if event == "attempt":
+            self.counts["attempts"] += 1
+            self.counts["rejected"] += not fields.get("accepted")
+
+    def _begin_sitting(self, consented: bool) -> CommandReply:
+        """The start screen's button (or a first command): the sitting begins, the log says who and what."""
+        if self.sitting_began is not None:
+            return CommandReply(True, steps_done=self.recorder.steps_done)
+        if self.agent.consent and not consented:
+            return CommandReply(False, (f"the participant has not agreed yet to: {self.agent.consent}",))
+        left = self.time_left()
+        if left is not None and left <= 0:
+            return CommandReply(False, ("the time limit was reached in an earlier sitting",))
+        first = self.log.count == 0
+        self._log(
+            "start" if first else "resume",
+            participant=self.agent.participant,
+            mode=self.agent.mode,
+            shown=self.agent.shown,
+            consent=self.agent.consent or None,
+            consented=bool(consented) if self.agent.consent else None,
+            time_limit=self.agent.time_limit,
+            interactions=self.recorder.steps_done,
+        )
+        self.counts["sittings"] += 1
+        self.sitting_began = time.monotonic()
+        self.ready_at = self.sitting_began
+        return CommandReply(True, steps_done=self.recorder.steps_done)
+
     # --- running ----------------------------------------------------------------------------------
 
     def run(self, on_progress: OnProgress | None = None) -> None:
-        """Take commands until the person finishes, the budget is spent, or the server pauses the session."""
+        """Take commands until the person finishes, the budget is spent, the time is up, or the server
+        pauses the session."""
         config = self.config
         if on_progress:
             on_progress(self.recorder.progress())
@@ -490,53 +814,129 @@ class HumanSession:
             observation = self.world.observe()
             self.graph = self.graph or self.describer.describe(observation)
             self._check_objectives(observation, reaching=False)
+            self._render_display(f"step{self.recorder.steps_done - 1:05d}")
         self._publish("waiting")
         while self.recorder.steps_done < config.steps:
-            pending = self.channel.next_command(self.poll_seconds)
+            left = self.time_left() if self.sitting_began is not None else None
+            if left is not None and left <= 0:
+                self._close_finished("the time limit is reached")
+                return
+            pending = self.channel.next_command(self.poll_seconds if left is None else min(self.poll_seconds, left))
             if pending is None:
                 continue
             if pending.kind == "pause":
+                if self.sitting_began is not None:
+                    self._log("pause", interactions=self.recorder.steps_done)
                 self.channel.close("paused")
                 if not self.recorder.steps_done:
                     raise Paused("the session was paused before its first interaction: nothing to summarise")
                 return
+            if pending.kind == "start":
+                reply = self._begin_sitting(pending.consented)
+                self._publish("waiting")  # before the reply, so the page's answer holds the started state
+                pending.reply.set_result(reply)
+                continue
             if pending.kind == "finish":
                 if not self.recorder.steps_done:
                     pending.reply.set_result(CommandReply(False, ("nothing to finish yet: issue a skill first",)))
                     continue
-                self._end("finished by the person")
-                self.channel.close("finished")
+                self._close_finished("finished by the person")
                 pending.reply.set_result(CommandReply(True, steps_done=self.recorder.steps_done))
                 return
+            if pending.kind == "rejected":
+                pending.reply.set_result(self._refused(pending))
+                continue
             try:
-                reply = self._command(pending.text, on_progress)
+                reply = self._attempt(pending.text, pending.think_s, on_progress, pending.via)
             except BaseException as error:
                 pending.reply.set_result(CommandReply(False, (f"{type(error).__name__}: {error}",)))
                 raise
             pending.reply.set_result(reply)
-        self._end("the budget is spent")
-        self.channel.close("finished")
+        self._close_finished("the budget is spent")
 
-    def _command(self, text: str, on_progress: OnProgress | None) -> CommandReply:
-        """Parse a person's skill text and execute its skills in order, recording each as one interaction."""
+    def _close_finished(self, reason: str) -> None:
+        self._end(reason)
+        self._message = reason
+        self._publish("finished")
+        self.channel.close("finished", reason)
+
+    def _attempt(
+        self, text: str, think_s: float | None, on_progress: OnProgress | None, via: str | None = None
+    ) -> CommandReply:
+        """One command of the person's, logged whatever becomes of it (with the think time before it)."""
+        started = self._begin_sitting(consented=False)
+        if not started.accepted:
+            return dataclasses.replace(started, steps_done=self.recorder.steps_done)
+        think = self._think(think_s)
+        reply, cycle = self._command(text, think, on_progress)
+        self._log(
+            "attempt",
+            text=text.strip()[:2000],
+            via=via,
+            accepted=reply.accepted,
+            errors=list(reply.errors),
+            cycle=cycle,
+            steps=[o["step"] for o in reply.outcomes],
+            succeeded=[bool(o.get("succeeded")) for o in reply.outcomes],
+            dropped=list(reply.dropped),
+            **think,
+        )
+        self.ready_at = time.monotonic()
+        return reply
+
+    def _refused(self, pending: _Pending) -> CommandReply:
+        """An input the page refused itself (`HumanChannel.reject`), logged as a rejected attempt."""
+        error = (pending.error.strip() or "refused by the page")[:500]
+        if self.sitting_began is None:
+            return CommandReply(False, ("the session has not started: nothing is recorded before Start",))
+        self._log(
+            "attempt",
+            text=pending.text.strip()[:2000],
+            via=pending.via,
+            accepted=False,
+            errors=[error],
+            cycle=None,
+            steps=[],
+            succeeded=[],
+            dropped=[],
+            **self._think(pending.think_s),
+        )
+        self.ready_at = time.monotonic()
+        self._publish("waiting")  # the end screen's counts follow
+        return CommandReply(False, (error,), steps_done=self.recorder.steps_done)
+
+    def _think(self, think_s: float | None) -> dict[str, float]:
+        """The think time before a command: the page's measure when it sent one, else the server's wait."""
+        waited = round(time.monotonic() - self.ready_at, 3)
+        return {"think_s": think_s if think_s is not None else waited, "waited_s": waited}
+
+    def _command(
+        self, text: str, think: Mapping[str, float], on_progress: OnProgress | None
+    ) -> tuple[CommandReply, int | None]:
+        """Parse a person's skill text and execute its skills in order, recording each as one interaction;
+        returns the reply and the cycle it made (None when it was refused)."""
         parsed: ParsedSkills = self.tools.parse(text, self.objects)
         if parsed.errors:
-            return CommandReply(False, tuple(e.message for e in parsed.errors), steps_done=self.recorder.steps_done)
+            errors = tuple(e.message for e in parsed.errors)
+            return CommandReply(False, errors, steps_done=self.recorder.steps_done), None
         if not parsed.skills:
             forms = " or ".join(spec.signature for spec in self.tools.specs)
-            return CommandReply(False, (f"expected a skill such as {forms}, got {text.strip()!r}",))
+            return CommandReply(False, (f"expected a skill such as {forms}, got {text.strip()!r}",)), None
         config = self.config
         step = self.recorder.steps_done
         budget = min(config.episode_length - step % config.episode_length, config.steps - step)
         cycle = self.store.next_cycle()
         record: dict[str, Any] = {"source": HUMAN_SOURCE, "mode": self.agent.mode, "command": text.strip(),
-                                  "attempts": [], "retrieved": [], "executed": []}  # fmt: skip
+                                  "attempts": [], "retrieved": [], "executed": [], "attempt": self.log.count,
+                                  **think}  # fmt: skip
         outcomes: list[dict[str, Any]] = []
         dropped: list[str] = []
         start = time.perf_counter()
         self._publish("executing")
         for skill in parsed.skills:
-            if len(outcomes) >= budget or (outcomes and not outcomes[-1]["succeeded"]):
+            left = self.time_left()
+            time_up = left is not None and left <= 0
+            if len(outcomes) >= budget or (outcomes and not outcomes[-1]["succeeded"]) or time_up:
                 dropped.append(str(skill))
                 continue
             record["executed"].append(str(skill))
@@ -552,7 +952,7 @@ class HumanSession:
         if done < config.steps and done % config.episode_length == 0:
             self._begin_episode(done)
         self._publish("waiting")
-        return CommandReply(True, outcomes=tuple(outcomes), dropped=tuple(dropped), steps_done=done)
+        return CommandReply(True, outcomes=tuple(outcomes), dropped=tuple(dropped), steps_done=done), cycle
 
     def _interact(self, skill: Skill, cycle: int, new_cycle: dict[str, Any] | None) -> dict[str, Any]:
         """Execute one skill (or hand move) and record it; returns its outcome record."""
@@ -563,7 +963,7 @@ class HumanSession:
             result = self.actions.execute(skill)
             outcome, succeeded, action = outcome_record(result), result.succeeded, action_key(result, self.workspace)
         else:
-            x, y, degrees = (float(v) for v in skill.args)
+            x, y, degrees = hand_target(skill, self.workspace)
             picked_at = self.world.object_poses()[skill.obj].position
             moved = self.world.hand_place(skill.obj, (x, y), math.radians(degrees))  # type: ignore[attr-defined]
             outcome = hand_outcome(skill.obj, picked_at, moved)
@@ -584,6 +984,7 @@ class HumanSession:
             agent_after=self.graph,
             new_cycle=dict(new_cycle) if new_cycle is not None else None,
         )
+        self._render_display(f"step{step:05d}")
         self._publish("executing")
         return outcome
 
@@ -595,13 +996,31 @@ class HumanSession:
         self.graph = self.describer.describe(observation)
         self._check_objectives(observation, reaching=False)
         self.recorder.begin_episode(episode, seed, step, self.graph)
+        self._render_display(f"episode{episode:03d}_start")
+
+    def _render_display(self, stem: str) -> None:
+        """The scene now at the size the person is shown (the world renders it, else it is resampled)."""
+        size = self.agent.image_size
+        observation = self.world.observe()
+        if all(view.shape == size for view in observation.views.values()):
+            views = dict(observation.views)
+        elif isinstance(self.world, RendersViews):
+            views = dict(self.world.render_views(size))
+        else:
+            views = {name: resize_view(view, size) for name, view in observation.views.items()}
+        self.display[stem] = {name: view.rgb for name, view in views.items()}
+        self.display.move_to_end(stem)
+        while len(self.display) > DISPLAY_KEPT:
+            self.display.popitem(last=False)
 
     def _end(self, reason: str) -> None:
         done = self.recorder.steps_done
+        self._log("end", reason=reason, interactions=done)
         self.store.set_meta(
             ENDED_META,
             {"reason": reason, "interactions": done, "cap": self.config.steps,
-             "at": datetime.now(UTC).isoformat(timespec="seconds")},
+             "at": datetime.now(UTC).isoformat(timespec="seconds"), "participant": self.agent.participant,
+             "active_s": round(self.active_s(), 3)},
         )  # fmt: skip
 
     # --- objectives and state ---------------------------------------------------------------------
@@ -623,6 +1042,7 @@ class HumanSession:
     def _publish(self, status: str) -> None:
         self._version += 1
         done = self.recorder.steps_done
+        left = self.time_left()
         self.channel.publish(
             HumanState(
                 version=self._version,
@@ -633,6 +1053,16 @@ class HumanSession:
                 mode=self.agent.mode,
                 observation=self.world.observe(),
                 objectives=self._objective_status(),
+                message=self._message,
+                started=self.sitting_began is not None,
+                time_left=None if left is None else max(0.0, round(left, 3)),
+                display=dict(self.display),
+                record={
+                    **self.counts,
+                    "active_s": round(self.active_s(), 3),
+                    "participant": self.agent.participant,
+                    "interactions": done,
+                },
             )
         )
 

@@ -20,7 +20,7 @@ from ive.runs.config import ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, FRAMES_DIR, STORE_FILE
 from ive.runs.store import EpisodeRecord, PoseRecord, RunStore, RunStoreError, StepRecord, check_schema
 from ive.runs.summary import read_metrics
-from ive.scene.graph import SceneGraph, SceneGraphError
+from ive.scene.graph import SceneGraphError, parse_recorded
 
 
 @dataclass(frozen=True)
@@ -78,11 +78,12 @@ class Position:
 
 
 def graph_record(text: str) -> dict[str, Any]:
-    """A scene graph in the paper's text format as ``{"text", "nodes", "edges": [[subject, relation, object]]}``."""
+    """A scene graph in the paper's text format as ``{"text", "nodes", "edges": [[subject, relation, object]]}``,
+    read with whatever relation names it uses (``To The Left Of (close)``, an oracle's or an agent's own)."""
     if not text:
         return {"text": "", "nodes": [], "edges": []}
     try:
-        graph = SceneGraph.parse(text)
+        graph = parse_recorded(text)
     except SceneGraphError:
         return {"text": text, "nodes": [], "edges": []}
     return {"text": graph.to_text(), "nodes": list(graph.nodes), "edges": [list(edge) for edge in graph.edges]}

@@ -9,10 +9,20 @@ read-only and follows the store as it grows (`ive view`):
                                   positions from N on (`RunReader`) and the live session's state; waits up
                                   to S seconds for something newer than N positions / state version V
   GET  /api/objectives?index=P    the expert's objectives and their status at position P
-  GET  /frames/NAME.png           a saved frame, or one rendered from the recorded poses
-  POST /api/skill {text, known}   execute a skill text; the reply, and the positions after `known`
+  GET  /frames/NAME.png           a saved frame (the simulator's size), or one rendered from the recorded poses
+  GET  /views/NAME.png            the same scene at the size the person is shown (`HumanAgent.image_size`)
+  POST /api/start {consented}     begin the person's sitting (the start screen's button)
+  POST /api/skill {text, known, think_ms, via}
+                                  execute a skill text; the reply, and the positions after `known`
+  POST /api/rejected {input, error, think_ms, via}
+                                  record an attempt the page refused itself (a click off the grid, say)
   POST /api/locate {view, x, y}   what a click on a view falls on: object, table point, cell
   POST /api/finish                end the person's session (the run is complete as it stands)
+
+In a study session (`HumanAgent.shown` ``study``) nothing an evaluation oracle computes leaves the server:
+the positions carry no evaluation graph, no new-graph flag and no unique-graph counts, and the perceived
+graph only where the mode's protocol shows it (`ive.methods.human.PROTOCOLS`). `ive view` and ``--demo``
+sessions show everything.
 
 Bad input is a JSON answer with the parser's messages, never a crash of the server. Nothing is
 fetched from the network: the page's scripts and styles are the package's own files.
@@ -34,6 +44,7 @@ import secrets
 import socket
 import threading
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +56,16 @@ from starlette.responses import FileResponse, HTMLResponse, JSONResponse, Respon
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from ive.methods.human import HumanAgent, HumanState, hand_tools, objective_statuses, objectives_for
+from ive.methods.human import (
+    PROTOCOLS,
+    VIEW_SIZE,
+    HumanAgent,
+    HumanState,
+    hand_point,
+    hand_tools,
+    objective_statuses,
+    objectives_for,
+)
 from ive.tools import PAPER_TOOLS, CellParam, ChoiceParam, NumberParam, ObjectParam, tool_box
 from ive.tools.skills import ToolRegistry
 from ive.world import DEFAULT_WORKSPACE, Workspace
@@ -76,6 +96,12 @@ _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 _TOKEN_SLOT = "{ive_token}"
 
 _FRAME_NAME = re.compile(r"^(step\d{5}|episode\d{3}_start)_(top|front)\.png$")
+
+EVALUATION_FIELDS = ("eval_graph", "new", "unique_eval", "unique_agent")
+"""What a position holds that an evaluation oracle computed (or that counts novelty): never sent in a study."""
+
+PNG_KEPT = 64
+"""How many encoded views at the person's size the server keeps (a scene is two)."""
 
 _CSS_COLOURS = {
     "red": "#d92929", "green": "#33a640", "blue": "#2659d9", "yellow": "#f2d926", "orange": "#f2801a",
@@ -169,6 +195,13 @@ class PlayApp:
         self.reader = RunReader(self.run_dir)
         self.renderer = PoseRenderer(self.reader.config)
         self.stopping = threading.Event()  # set when the server shuts down: waiting requests answer at once
+        agent = self.reader.config.agent
+        self.human = agent if isinstance(agent, HumanAgent) else None
+        self.study = session is not None and self.human is not None and self.human.shown == "study"
+        self.shows_graph = not self.study or PROTOCOLS[self.human.mode].perceived_graph
+        self.view_size = self.human.image_size if self.human is not None else VIEW_SIZE
+        self._pngs: OrderedDict[tuple[str, str], bytes] = OrderedDict()
+        self._pngs_lock = threading.Lock()
         self.info = self._info()
 
     # --- what the page is told once -------------------------------------------------------------------
@@ -184,12 +217,20 @@ class PlayApp:
         views = {}
         if observation is not None:
             views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
+        human = self.human
         return {
             "run": str(self.run_dir),
             "name": self.run_dir.name,
             "method": self.reader.method,
             "mode": mode,
             "readonly": self.session is None,
+            "shown": ("study" if self.study else "demo") if self.session is not None else "all",
+            "protocol": PROTOCOLS[mode].to_dict() if mode else None,
+            "perceived_graph": self.shows_graph,
+            "participant": human.participant if human is not None else "",
+            "consent": human.consent if human is not None else "",
+            "time_limit": human.time_limit if human is not None else None,
+            "examples": [f"{spec.verb}({', '.join(spec.example)})" for spec in registry.specs if spec.example],
             "objects": objects,
             "colours": {name: _CSS_COLOURS.get(name.split()[0], "#999999") for name in objects},
             "vocabulary": registry.action_types_block(),
@@ -242,11 +283,22 @@ class PlayApp:
     def _timeline_answer(self, after: int) -> dict[str, Any]:
         positions = self.reader.after(after)
         return {
-            "positions": [p.to_dict() for p in positions],
+            "positions": [self._position_record(p) for p in positions],
             "total": len(self.reader.positions),
             "live": _state_record(self.live_state()),
             "finished": self.reader.finished(),
         }
+
+    def _position_record(self, position) -> dict[str, Any]:
+        """A position as the page gets it: in a study, without what an evaluation oracle computed, and without
+        the perceived graph where the mode's protocol does not show it."""
+        record = position.to_dict()
+        if self.study:
+            for key in EVALUATION_FIELDS:
+                record.pop(key, None)
+        if not self.shows_graph:
+            record.pop("agent_graph", None)
+        return record
 
     def objectives(self, index: int) -> list[dict[str, Any]]:
         if not self.info["objectives"]:
@@ -276,6 +328,37 @@ class PlayApp:
         if observation is None or view not in observation.views:
             return _error(404, f"no frame was saved for {stem!r} and none can be rendered: {self.renderer.error}")
         return Response(png(observation.view(view).rgb), media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+    def view(self, name: str) -> Response:
+        """A scene's view at the size the person is shown: the live session's render of a latest scene, else
+        one rendered from the recorded poses, else (a world this machine cannot build) the saved frame."""
+        match = _FRAME_NAME.match(name)
+        if match is None:
+            return _error(404, f"no view {name!r}: expected step00012_top.png or episode000_start_front.png")
+        stem, view = match.groups()
+        with self._pngs_lock:
+            cached = self._pngs.get((stem, view))
+        if cached is None:
+            rgb = self._view_rgb(stem, view)
+            if rgb is None:
+                return self.frame(name)
+            cached = png(rgb)
+            with self._pngs_lock:
+                self._pngs[(stem, view)] = cached
+                while len(self._pngs) > PNG_KEPT:
+                    self._pngs.popitem(last=False)
+        return Response(cached, media_type="image/png", headers={"Cache-Control": "no-cache"})
+
+    def _view_rgb(self, stem: str, view: str):
+        live = self.live_state()
+        if live is not None and view in live.display.get(stem, {}):
+            return live.display[stem][view]
+        self.reader.refresh()
+        position = next((p for p in reversed(self.reader.positions) if p.frame == stem), None)
+        if position is None:
+            return None
+        views = self.renderer.views(position.poses, self.view_size)
+        return views[view].rgb if views is not None and view in views else None
 
     def close(self) -> None:
         self.reader.close()
@@ -311,6 +394,9 @@ def _state_record(state: HumanState | None) -> dict[str, Any] | None:
         "mode": state.mode,
         "objectives": [s.to_dict() for s in state.objectives],
         "message": state.message,
+        "started": state.started,
+        "time_left": state.time_left,
+        "record": dict(state.record),
     }
 
 
@@ -408,6 +494,9 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
     def frame(request: Request) -> Response:
         return play.frame(request.path_params["name"])
 
+    def view(request: Request) -> Response:
+        return play.view(request.path_params["name"])
+
     async def skill(request: Request) -> Response:
         if play.session is None:
             return _error(403, "this page only watches the run (ive view): nothing can be issued here")
@@ -416,8 +505,31 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         if not isinstance(text, str) or not text.strip():
             return _error(400, "expected a skill, e.g. move(red round, B3), in the JSON field 'text'")
         known = body.get("known", 0) if isinstance(body.get("known", 0), int) else 0
-        reply = await _in_thread(play.session.channel.submit, text)
+        think_s, via = _think_s(body), body.get("via")
+        reply = await _in_thread(lambda: play.session.channel.submit(text, think_s=think_s, via=via))
         return JSONResponse({"reply": reply.to_dict(), **play._timeline_answer(max(0, known))})
+
+    async def rejected(request: Request) -> Response:
+        if play.session is None:
+            return _error(403, "this page only watches the run (ive view): nothing is recorded here")
+        body = await _body(request)
+        text, error = body.get("input"), body.get("error")
+        if not isinstance(text, str) or not isinstance(error, str) or not error.strip():
+            return _error(400, "expected what the person did in 'input' and what the page told them in 'error'")
+        reply = await _in_thread(
+            lambda: play.session.channel.reject(text, error, think_s=_think_s(body), via=body.get("via"))
+        )
+        return JSONResponse({"reply": reply.to_dict()})
+
+    async def start_(request: Request) -> Response:
+        if play.session is None:
+            return _error(403, "this page only watches the run (ive view)")
+        body = await _body(request)
+        consented = body.get("consented", False)
+        if not isinstance(consented, bool):
+            return _error(400, "expected 'consented' true or false")
+        reply = await _in_thread(play.session.channel.start, consented)
+        return JSONResponse({"reply": reply.to_dict(), **play._timeline_answer(0)})
 
     async def locate_(request: Request) -> Response:
         body = await _body(request)
@@ -432,9 +544,10 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         if not (0 <= x <= width and 0 <= y <= height):
             return _error(400, f"expected the click's image point inside the {width}x{height} view, got ({x:g}, {y:g})")
         try:
-            return JSONResponse(locate(observation, view, float(x), float(y), play.workspace))
+            found = locate(observation, view, float(x), float(y), play.workspace)
         except ValueError as error:
             return _error(400, str(error))
+        return JSONResponse({**found, "hand": list(hand_point(*found["xy"], play.workspace))})
 
     async def finish(request: Request) -> Response:
         if play.session is None:
@@ -448,7 +561,10 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         Route("/api/timeline", timeline),
         Route("/api/objectives", objectives),
         Route("/frames/{name}", frame),
+        Route("/views/{name}", view),
+        Route("/api/start", start_, methods=["POST"]),
         Route("/api/skill", skill, methods=["POST"]),
+        Route("/api/rejected", rejected, methods=["POST"]),
         Route("/api/locate", locate_, methods=["POST"]),
         Route("/api/finish", finish, methods=["POST"]),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),
@@ -461,6 +577,12 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
     app.state.play = play
     app.state.guard = guard
     return app
+
+
+def _think_s(body: dict[str, Any]) -> float | None:
+    """The think time the page measured (its ``think_ms``) in seconds, or None (the session checks it)."""
+    think = body.get("think_ms")
+    return think / 1000 if isinstance(think, int | float) and not isinstance(think, bool) else None
 
 
 async def _in_thread(function, *args):
@@ -478,27 +600,36 @@ def check_port(port: int) -> None:
         raise ValueError(f"expected a port 0-65535 (0: any free one), got {port!r}")
 
 
+def listen(port: int = 0) -> socket.socket:
+    """A socket bound to 127.0.0.1:`port` (0: any free one) and listening: connections made before a server
+    serves it wait in the backlog. `ive play` takes one before it creates anything, so a busy port leaves
+    no half-made run behind. OSError when the port is taken, ValueError outside 0-65535."""
+    check_port(port)
+    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        listener.bind((PlayServer.host, port))
+        listener.listen(128)
+    except OSError:
+        listener.close()
+        raise
+    return listener
+
+
 class PlayServer:
     """`app` served on 127.0.0.1:`port` (0: any free port) by uvicorn: `run()` here (Ctrl-C stops it), or
-    `start()` in a background thread and `stop()`. The socket is bound at construction, so `url` is known
-    before serving, a port in use fails at once (OSError), a port outside 0-65535 is a ValueError, and a
-    request made before `run()` serves waits. The app's `PageGuard`, if it has one, learns the port."""
+    `start()` in a background thread and `stop()`. The socket is bound at construction (or is `sock`, one
+    `listen` made), so `url` is known before serving, a port in use fails at once (OSError), a port outside
+    0-65535 is a ValueError, and a request made before `run()` serves waits. The app's `PageGuard`, if it
+    has one, learns the port."""
 
     host = "127.0.0.1"
 
-    def __init__(self, app: Starlette, port: int = 0) -> None:
+    def __init__(self, app: Starlette, port: int = 0, sock: socket.socket | None = None) -> None:
         import uvicorn
 
-        check_port(port)
         self.app = app
-        self.socket = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            self.socket.bind((self.host, port))
-            self.socket.listen(128)  # connections made before uvicorn serves wait in the backlog
-        except OSError:
-            self.socket.close()
-            raise
+        self.socket = sock if sock is not None else listen(port)
         self.port = self.socket.getsockname()[1]
         guard = getattr(app.state, "guard", None)
         if guard is not None:
@@ -547,6 +678,12 @@ class PlayServer:
         self.request_stop()
         if self._thread is not None:
             self._thread.join(10)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait up to `timeout` seconds for a server `start()`ed in the background to stop; whether it has."""
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self._thread is None or not self._thread.is_alive()
 
     def __enter__(self) -> PlayServer:
         return self.start() if self._thread is None else self

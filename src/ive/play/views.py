@@ -3,9 +3,11 @@ the object under a pixel, and frames rendered from recorded poses when a run sav
 
 The grid is drawn by the page over each image (SVG), from lines and labels projected here through
 the view's camera model (`ive.world.CameraView.world_to_pixels`, as `ive.sim.grid_overlay` draws
-it), in image pixels. A click or a drag's end becomes a point of the table plane by intersecting
-the pixel's ray with it; what a click falls on is read from the view's segmentation image, the
-same masks perception uses. Nothing here knows of HTTP.
+it), in the simulator's image pixels: the views a person sees are the same cameras at a larger size, so
+the grid scales with them, and clicks are read back in the simulator's pixels, where perception works.
+A click or a drag's end becomes a point of the table plane by intersecting the pixel's ray with it;
+what a click falls on is read from the view's segmentation image, the same masks perception uses.
+Nothing here knows of HTTP.
 """
 
 from __future__ import annotations
@@ -21,7 +23,16 @@ from PIL import Image
 from ive.runs.config import ExploreConfig
 from ive.runs.recorder import set_poses
 from ive.runs.store import PoseRecord
-from ive.world import BACKGROUND_ID, GRID_COLUMNS, GRID_ROWS, CameraView, Observation, Workspace
+from ive.world import (
+    BACKGROUND_ID,
+    GRID_COLUMNS,
+    GRID_ROWS,
+    CameraView,
+    Observation,
+    RendersViews,
+    Workspace,
+    resize_view,
+)
 
 
 def grid_geometry(view: CameraView, workspace: Workspace) -> dict[str, Any]:
@@ -95,8 +106,9 @@ def locate(observation: Observation, view_name: str, x: float, y: float, workspa
 
 
 def png(rgb: np.ndarray) -> bytes:
+    """`rgb` as PNG bytes, compressed lightly: the page waits for them, the disk does not keep them."""
     buffer = io.BytesIO()
-    Image.fromarray(rgb).save(buffer, format="PNG")
+    Image.fromarray(rgb).save(buffer, format="PNG", compress_level=1)
     return buffer.getvalue()
 
 
@@ -116,6 +128,20 @@ class PoseRenderer:
 
             self._world = make_world(self.config.world, self.config.seed)
         return self._world
+
+    def views(self, poses: Mapping[str, PoseRecord], size: tuple[int, int]) -> dict[str, CameraView] | None:
+        """The views of the scene at `poses` rendered at `size` (height, width), what a person is shown: by the
+        world at that size where it can (`ive.world.RendersViews`), else resampled; None if no world builds."""
+        with self._lock:
+            try:
+                world = self._built()
+                set_poses(world, poses)
+                if isinstance(world, RendersViews):
+                    return dict(world.render_views(size))
+                return {name: resize_view(view, size) for name, view in world.observe().views.items()}
+            except Exception as error:  # as `observation`: a world this machine cannot build
+                self.error = f"{type(error).__name__}: {error}"
+                return None
 
     def observation(self, poses: Mapping[str, PoseRecord] | None = None) -> Observation | None:
         """The views of the scene at `poses` (the world's first layout if None); None if no world can be built."""

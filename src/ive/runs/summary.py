@@ -72,6 +72,18 @@ def compute_metrics(store: RunStore, config: ExploreConfig) -> dict[str, Any]:
     return metrics_of(config, steps, cycles, episodes, store.call_totals(), method=method, stopped=stopped)
 
 
+def metrics_at(store: RunStore, interactions: int) -> dict[str, Any]:
+    """The Appendix A metrics (unique scene graphs, entropy, information gain, count-based empowerment) of
+    the run's first `interactions` interactions, on its evaluation graphs: what a comparison at an equal
+    budget reads of a longer run (the paper also compares people with IVE over the first 50 transitions)."""
+    steps = []
+    for step in store.steps():
+        if len(steps) == interactions:
+            break
+        steps.append(step)
+    return summarize(interactions_of(steps, list(store.episodes()))).to_dict()
+
+
 def stopped_message(store: RunStore) -> str | None:
     """Why the run in `store` stopped before its budget when it was asked to (a limit reached), or None."""
     stopped = store.get_meta("stopped")

@@ -6,9 +6,16 @@
 // the views (/api/locate says what a click falls on); in hand mode an object is dragged. When a scene is
 // fully on screen (both frames decoded, both graphs drawn) body[data-shown] is its index and
 // window.ivePlay.rendered records when, for tests and the benchmark.
+//
+// A person's session opens on the mode's start screen (the protocol's instructions, the participant id,
+// the consent line, the budget and the time limit) and closes on an end screen that says what was
+// recorded. In a study session (info.shown "study") the server sends nothing an evaluation oracle computes,
+// and the page draws none of it: no unique-graph counts, no new-graph tags, no evaluation graph; the
+// perceived graph only where the mode's protocol shows it (info.perceived_graph). Interactions are numbered
+// from 1 everywhere (the header, the slider, the history, the outcome).
 "use strict";
 
-const ivePlay = { rendered: [], submittedAt: null, errors: [] };
+const ivePlay = { rendered: [], submittedAt: null, errors: [], readyAt: null, thinks: [], refused: [] };
 window.ivePlay = ivePlay;
 
 const $ = (id) => document.getElementById(id);
@@ -27,6 +34,9 @@ let selected = null; // {object, view, x, y}
 let drag = null; // hand mode: {object, view, x0, y0, x, y}
 let pendingRender = 0;
 let completion = { items: [], index: -1, start: 0, end: 0, navigated: false };
+let ended = false; // the end screen is up: the server may go, and that is no error
+let begun = false; // the person pressed Start on this page
+let clockTimer = null;
 
 // --- helpers -------------------------------------------------------------------------------------------
 
@@ -61,7 +71,16 @@ function showErrors(messages) {
 }
 
 function playing() {
-  return info && !info.readonly && live && ["waiting", "executing"].includes(live.status);
+  return info && !info.readonly && live && live.started && ["waiting", "executing"].includes(live.status);
+}
+
+function study() {
+  return info && info.shown === "study";
+}
+
+// An interaction's number as a person reads it, everywhere on the page: the first one is 1.
+function number(position) {
+  return position.step + 1;
 }
 
 // --- start ---------------------------------------------------------------------------------------------
@@ -76,6 +95,8 @@ async function start() {
   for (const view of VIEWS) drawGrid(view);
   if (!info.readonly) setUpCommands();
   if (info.objectives.length) $("objectives-panel").hidden = false;
+  $("graph-panel").hidden = !info.perceived_graph;
+  if (!study()) addEvaluationPanel();
   $("slider").addEventListener("input", () => {
     const index = Number($("slider").value);
     follow = index === positions.length - 1;
@@ -89,18 +110,37 @@ async function start() {
   poll();
 }
 
+function addEvaluationPanel() {
+  // demo sessions and `ive view` only: a study's page never holds the evaluation oracle's graph
+  const panel = el("details", { id: "eval-panel" });
+  panel.append(el("summary", {}, "Evaluation graph (the oracle's; never shown to an agent)"));
+  panel.append(el("svg", { id: "eval-graph", class: "graph", viewBox: "0 0 320 210", role: "img",
+    "aria-label": "evaluation scene graph" }, null, SVG));
+  panel.append(el("pre", { id: "eval-graph-text", class: "graph-text" }));
+  $("demo-slot").replaceWith(panel);
+}
+
 async function poll() {
-  for (;;) {
+  while (!ended) {
     try {
       const version = live ? live.version : -1;
       const answer = await getJSON(`/api/timeline?after=${positions.length}&version=${version}&wait=15`);
       take(answer);
     } catch (error) {
-      $("status").textContent = "server gone";
-      $("status").className = "badge failed";
+      if (ended || over()) { showEnd(); return; }
+      $("status").textContent = info.readonly ? "the server stopped" : "paused: the server stopped (nothing recorded is lost)";
+      $("status").className = "badge done";
+      for (const node of $("command").querySelectorAll("input, button")) node.disabled = true;
       await new Promise((resolve) => setTimeout(resolve, 2000));
     }
   }
+}
+
+function over() {
+  // the session is over as far as the page knows: finished, or the last answer spent the budget or the time
+  if (!live || info.readonly) return false;
+  if (live.status === "finished") return true;
+  return live.steps_done >= live.cap || (live.time_left !== null && live.time_left <= 0);
 }
 
 function take(answer) {
@@ -114,12 +154,17 @@ function take(answer) {
   updateHistory();
   if (follow && positions.length && shown !== positions.length - 1) show(positions.length - 1);
   else if (positions.length) updateObjectives(shown);
+  if (!info.readonly && live) {
+    if (live.status === "finished") showEnd();
+    else if (!live.started && ["waiting", "executing"].includes(live.status)) showStart();
+  }
 }
 
 function updateStatus(finished) {
   const status = $("status");
   if (live) {
-    status.textContent = live.status === "waiting" ? "your turn" : live.status;
+    const words = { waiting: live.started ? "your turn" : "not started", executing: "moving\u2026" };
+    status.textContent = words[live.status] || live.status;
     status.className = "badge " + (playing() ? "live" : live.status === "failed" ? "failed" : "done");
     if (live.status === "failed" && live.message) showErrors([live.message]);
   } else {
@@ -128,13 +173,115 @@ function updateStatus(finished) {
   }
   const last = positions[positions.length - 1];
   const steps = positions.filter((p) => p.kind === "step").length;
-  const parts = [`${steps} / ${info.cap} interactions`];
-  if (last) parts.push(`episode ${last.episode}`, `${last.unique_eval} unique graphs`, `${last.unique_agent} perceived`);
-  $("counts").textContent = parts.join(" · ");
-  const command = $("command");
-  if (!info.readonly) {
-    for (const node of command.querySelectorAll("input, button")) node.disabled = !playing();
+  const noun = steps === 1 ? "interaction" : "interactions";
+  const parts = [info.readonly ? `${steps} ${noun}` : `${steps} ${noun} so far`];
+  if (!info.readonly) parts.push(`budget: at most ${info.cap}, finish whenever you like`);
+  if (last) parts.push(`episode ${last.episode + 1}`);
+  if (last && !study() && last.unique_eval !== undefined) {
+    parts.push(`${last.unique_eval} unique graphs`, `${last.unique_agent} perceived`);
   }
+  $("counts").textContent = parts.join(" \u00b7 ");
+  updateClock();
+  if (!info.readonly) {
+    for (const node of document.querySelectorAll("#command input, #command button, #command-more input, #command-more button")) {
+      node.disabled = !playing();
+    }
+  }
+}
+
+function updateClock() {
+  const clock = $("clock");
+  if (info.readonly || !live || live.time_left === null || live.time_left === undefined) { clock.hidden = true; return; }
+  clock.hidden = false;
+  if (!clockTimer) clockTimer = setInterval(tick, 1000);
+  clock.dataset.left = String(live.time_left);
+  clock.dataset.since = String(performance.now());
+  tick();
+}
+
+function tick() {
+  const clock = $("clock");
+  const running = live && live.started && ["waiting", "executing"].includes(live.status);
+  const since = running ? (performance.now() - Number(clock.dataset.since)) / 1000 : 0;
+  const left = Math.max(0, Number(clock.dataset.left) - since);
+  const minutes = Math.floor(left / 60), seconds = Math.floor(left % 60);
+  clock.textContent = `${minutes}:${String(seconds).padStart(2, "0")} left`;
+  clock.classList.toggle("low", left < 60);
+}
+
+// --- the start and end screens ---------------------------------------------------------------------------
+
+function budgetText() {
+  const parts = [`You have at most ${info.cap} interactions (an interaction is one move of one object); `
+    + "there is no number to reach, and you may finish whenever you like with \u201cFinish the session\u201d."];
+  if (info.time_limit) parts.push(`The session ends by itself after ${info.time_limit} minutes of play.`);
+  return parts.join(" ");
+}
+
+function showStart() {
+  const screen = $("start-screen");
+  if (!screen.hidden || ended || begun) return;
+  const protocol = info.protocol || { title: "Explore", instructions: [] };
+  const again = positions.some((p) => p.kind === "step");
+  $("start-title").textContent = again ? `${protocol.title}: welcome back` : protocol.title;
+  const instructions = $("start-instructions");
+  instructions.replaceChildren(...protocol.instructions.map((text) => el("p", {}, text)));
+  const objectives = $("start-objectives");
+  objectives.hidden = !info.objectives.length;
+  objectives.replaceChildren(...info.objectives.map((o) => el("li", {}, o.text)));
+  $("start-budget").textContent = budgetText();
+  $("start-participant").textContent = info.participant || "(none)";
+  $("consent-row").hidden = !info.consent;
+  $("consent-text").textContent = info.consent || "";
+  $("start-button").textContent = again ? "Continue" : "Start";
+  $("start-button").disabled = false;
+  screen.hidden = false;
+  $("start-button").focus();
+}
+
+async function pressStart() {
+  if (info.consent && !$("consent").checked) {
+    $("start-errors").textContent = "Please tick the box above to agree first.";
+    return;
+  }
+  $("start-button").disabled = true;
+  const answer = await postJSON("/api/start", { consented: Boolean(info.consent && $("consent").checked) });
+  const errors = answer.errors || (answer.reply.accepted ? [] : answer.reply.errors);
+  if (errors.length) {
+    $("start-errors").textContent = errors.join("\n");
+    $("start-button").disabled = false;
+    return;
+  }
+  begun = true;
+  $("start-screen").hidden = true;
+  take(answer);
+  ivePlay.readyAt = performance.now();
+  $("skill-input").focus();
+}
+
+function showEnd() {
+  if (ended && !$("end-screen").hidden) return;
+  ended = true;
+  $("start-screen").hidden = true;
+  const record = (live && live.record) || {};
+  const steps = live ? live.steps_done : positions.filter((p) => p.kind === "step").length;
+  $("end-reason").textContent = live && live.message
+    ? `The session is over (${live.message}).` : "The session is over.";
+  const minutes = (record.active_s || 0) / 60;
+  const items = [
+    `${steps} interaction${steps === 1 ? "" : "s"}: each move, its outcome and both camera views`,
+    `${record.attempts ?? steps} attempt${record.attempts === 1 ? "" : "s"} typed or clicked, `
+      + `${record.rejected ?? 0} of them not understood (kept with the message you saw)`,
+    "the time you took before each move",
+    `${minutes.toFixed(1)} minutes of play, with every start and pause`,
+    `under the participant id ${record.participant || info.participant || "(none)"}, nothing else about you`,
+  ];
+  $("end-recorded").replaceChildren(...items.map((text) => el("li", {}, text)));
+  $("end-screen").hidden = false;
+  $("status").textContent = "finished";
+  $("status").className = "badge done";
+  for (const node of document.querySelectorAll("#command input, #command button, #command-more button")) node.disabled = true;
+  if (clockTimer) { clearInterval(clockTimer); clockTimer = null; }
 }
 
 // --- showing a scene -----------------------------------------------------------------------------------
@@ -145,26 +292,44 @@ async function show(index) {
   shown = index;
   const ticket = ++pendingRender;
   $("slider").value = String(index);
-  const label = position.kind === "start" ? `episode ${position.episode} starts` : `after interaction ${position.step}`;
-  $("position-label").textContent = `${index + 1} / ${positions.length}: ${label} · ${position.unique_eval} unique graphs so far`;
-  const loads = VIEWS.map((view) => loadFrame(view, `/frames/${position.frame}_${view}.png`));
-  drawGraph($("agent-graph"), position.agent_graph);
-  $("agent-graph-text").textContent = position.agent_graph.text;
-  drawGraph($("eval-graph"), position.eval_graph);
-  $("eval-graph-text").textContent = position.eval_graph.text;
+  const label = position.kind === "start"
+    ? `episode ${position.episode + 1} starts (a new layout)` : `after interaction ${number(position)}`;
+  const unique = !study() && position.unique_eval !== undefined ? ` \u00b7 ${position.unique_eval} unique graphs so far` : "";
+  $("position-label").textContent = `${label}${unique}`;
+  const loads = VIEWS.map((view) => loadFrame(view, `/views/${position.frame}_${view}.png`));
+  if (position.agent_graph) {
+    drawGraph($("agent-graph"), position.agent_graph);
+    $("agent-graph-text").textContent = position.agent_graph.text;
+  }
+  if (position.eval_graph && $("eval-graph")) {
+    drawGraph($("eval-graph"), position.eval_graph);
+    $("eval-graph-text").textContent = position.eval_graph.text;
+  }
   markHistory(index);
   updateObjectives(index);
-  if (position.kind === "step") {
-    const mark = position.succeeded ? "ok" : `failed (${position.failure}): ${position.message}`;
-    $("outcome").textContent = `${position.skill}: ${mark}${position.new ? " · a new scene graph" : ""}`;
-  } else {
-    $("outcome").textContent = `episode ${position.episode}: a new layout`;
-  }
+  showOutcome(position);
   await Promise.all(loads);
   if (ticket !== pendingRender) return;
   document.body.dataset.shown = String(index);
   ivePlay.rendered.push({ index, t: performance.now() });
+  if (index === positions.length - 1 && playing()) ivePlay.readyAt = performance.now();
   document.dispatchEvent(new CustomEvent("ive:shown", { detail: { index } }));
+}
+
+function showOutcome(position) {
+  // the result of the move shown, where the eye is after issuing it (under the skill box): failures in red
+  const outcome = $("outcome");
+  const failed = position.kind === "step" && !position.succeeded;
+  $("scene").classList.toggle("failed", failed);
+  if (position.kind === "step") {
+    const mark = position.succeeded ? "\u2713 done" : `\u2717 failed (${position.failure}): ${position.message}`;
+    const fresh = !study() && position.new ? " \u00b7 a new scene graph" : "";
+    outcome.textContent = `Interaction ${number(position)}: ${position.skill} \u2014 ${mark}${fresh}`;
+    outcome.className = position.succeeded ? "ok" : "bad";
+  } else {
+    outcome.textContent = `Episode ${position.episode + 1}: a new layout`;
+    outcome.className = "";
+  }
 }
 
 function loadFrame(view, url) {
@@ -204,12 +369,13 @@ function updateHistory() {
   for (const position of steps.slice(have)) {
     const item = el("li", { "data-index": String(position.index) });
     if (position.kind === "start") {
-      item.append(el("span", { class: "muted" }, `episode ${position.episode}: new layout`));
+      item.className = "start";
+      item.append(el("span", { class: "number" }, ""), `episode ${position.episode + 1}: new layout`);
     } else {
-      item.append(el("code", {}, position.skill), " ");
+      item.append(el("span", { class: "number" }, String(number(position))), el("code", {}, position.skill), " ");
       item.append(el("span", { class: position.succeeded ? "ok" : "bad" },
         position.succeeded ? "\u2713 ok" : `\u2717 ${position.failure}: ${position.message}`));
-      if (position.new) item.append(" ", el("span", { class: "new" }, "new graph"));
+      if (!study() && position.new) item.append(" ", el("span", { class: "new" }, "new graph"));
     }
     item.addEventListener("click", () => {
       follow = position.index === positions.length - 1;
@@ -270,15 +436,16 @@ async function locate(view, point) {
 
 function setUpCommands() {
   $("command").hidden = false;
+  $("command-more").hidden = false;
   const hand = info.mode === "hand";
   $("hand-controls").hidden = !hand;
-  $("selection").textContent = hand
-    ? "Drag an object in a view and let go where it should go, or type a hand(...) skill."
-    : "Click an object, then a target object (and a relation) or a free spot (its cell).";
+  $("skill-input").placeholder = info.examples.length ? `e.g. ${info.examples[0]}` : "";
+  setUpSelectionText();
+  $("start-button").addEventListener("click", pressStart);
   $("skill-form").addEventListener("submit", (event) => {
     event.preventDefault();
     if (completionOpen() && completion.navigated) { accept(completion.index); return; }
-    submit($("skill-input").value);
+    submit($("skill-input").value, "typed");
   });
   const input = $("skill-input");
   input.addEventListener("input", complete);
@@ -295,16 +462,41 @@ function setUpCommands() {
   }
 }
 
-function atLatest() {
+function atLatest(view, point) {
   if (shown === positions.length - 1) return true;
-  showErrors(["you are looking at an earlier scene: tick \u201cfollow the latest\u201d to act on the table as it is"]);
+  refuse(`${info.mode === "hand" ? "press" : "click"} on the ${view} view ${at(point)} of an earlier scene`,
+    "you are looking at an earlier scene: tick \u201cfollow the latest\u201d to act on the table as it is",
+    info.mode === "hand" ? "drag" : "click");
   return false;
 }
 
+function at(point) {
+  return `at (${Math.round(point.x)}, ${Math.round(point.y)})`;
+}
+
+function thinkTime() {
+  // the think time: from the latest scene on screen (or the last answer) to now, in ms (null before Start)
+  return ivePlay.readyAt === null ? null : Math.max(0, Math.round(performance.now() - ivePlay.readyAt));
+}
+
+async function refuse(input, message, via) {
+  // an input the page refuses itself (a click off the grid, a drag of nothing): shown, and recorded as an
+  // attempt like the parser's refusals, so a study has every attempt
+  showErrors([message]);
+  const body = { input, error: message, via };
+  const think = thinkTime();
+  if (think !== null) body.think_ms = think;
+  ivePlay.readyAt = performance.now();
+  try {
+    ivePlay.refused.push({ input, message, answer: await postJSON("/api/rejected", body) });
+  } catch (error) { /* the server is gone: the poll says so */ }
+}
+
 async function pointerDown(view, event) {
-  if (!playing() || !atLatest()) return;
+  if (!playing()) return;
   event.preventDefault();
   const point = imagePoint(view, event);
+  if (!atLatest(view, point)) return;
   if (info.mode === "hand") {
     $(`overlay-${view}`).setPointerCapture(event.pointerId);
     drag = { view, x0: point.x, y0: point.y, x: point.x, y: point.y, object: null, pending: locate(view, point) };
@@ -334,22 +526,35 @@ async function pointerUp(view, event) {
   const point = imagePoint(view, event);
   const picked = await current.pending;
   clearMarks();
-  if (!picked.object) { showErrors(["nothing there to take: press on an object and drag it"]); return; }
+  const from = `from (${Math.round(current.x0)}, ${Math.round(current.y0)})`;
+  const gesture = `drag on the ${view} view ${from} to (${Math.round(point.x)}, ${Math.round(point.y)})`;
+  if (!picked.object) {
+    refuse(`${gesture}, from no object`, "nothing there to take: press on an object and drag it", "drag");
+    return;
+  }
   if (Math.hypot(point.x - current.x0, point.y - current.y0) < 2) {
-    showErrors([`drag the ${picked.object} to where it should go`]);
+    refuse(`${gesture}: the ${picked.object}, not moved`, `drag the ${picked.object} to where it should go`, "drag");
     return;
   }
   const target = await locate(view, point);
   if (target.errors) { showErrors(target.errors); return; }
+  if (!target.cell) {
+    refuse(`${gesture}: the ${picked.object}, off the grid`, "that spot is off the grid: let go inside A1..E10", "drag");
+    return;
+  }
   const degrees = Number($("rotation").value) || 0;
-  const [x, y] = target.xy;
-  submit(`hand(${picked.object}, ${x.toFixed(3)}, ${y.toFixed(3)}, ${degrees})`);
+  const [right, down] = target.hand; // cm to the right and down in the top view, as hand(obj, X, Y, DEGREES) reads
+  submit(`hand(${picked.object}, ${right}, ${down}, ${degrees})`, "drag");
 }
 
 function clickedAt(view, point, found) {
   showErrors([]);
   if (!selected) {
-    if (!found.object) { showErrors(["click an object first (it is what the robot will move)"]); return; }
+    if (!found.object) {
+      refuse(`click on the ${view} view ${at(point)}: ${found.cell ? `cell ${found.cell}` : "off the grid"}, no object`,
+        "click an object first (it is what the robot will move)", "click");
+      return;
+    }
     selected = { object: found.object };
     clearMarks();
     markPoint(view, point.x, point.y, found.object);
@@ -363,10 +568,14 @@ function clickedAt(view, point, found) {
     offerRelations(found.object);
     return;
   }
-  if (!found.cell) { showErrors(["that spot is off the grid: click inside A1..E10"]); return; }
+  if (!found.cell) {
+    refuse(`click on the ${view} view ${at(point)} for the ${selected.object}: off the grid`,
+      "that spot is off the grid: click inside A1..E10", "click");
+    return;
+  }
   const text = `move(${selected.object}, ${found.cell})`;
   cancelSelection();
-  submit(text);
+  submit(text, "click");
 }
 
 function relationsOf() {
@@ -384,7 +593,7 @@ function offerRelations(target) {
       button.addEventListener("click", () => {
         const text = `move(${selected.object}, ${relation}, ${target})`;
         cancelSelection();
-        submit(text);
+        submit(text, "click");
       });
       box.append(button);
     }
@@ -394,7 +603,7 @@ function offerRelations(target) {
     button.addEventListener("click", () => {
       const text = `arrange(${selected.object})`;
       cancelSelection();
-      submit(text);
+      submit(text, "click");
     });
     box.append(button);
   }
@@ -412,27 +621,37 @@ function cancelSelection() {
 }
 
 function setUpSelectionText() {
+  const examples = info.examples.join(" or ");
   $("selection").textContent = info.mode === "hand"
-    ? "Drag an object in a view and let go where it should go, or type a hand(...) skill."
-    : "Click an object, then a target object (and a relation) or a free spot (its cell).";
+    ? `Drag an object in a view and let go where it should go, or type e.g. ${examples} `
+      + "(X cm to the right, Y cm down in the top view)."
+    : `Click an object, then a target object (and a relation) or a free spot (its cell); or type e.g. ${examples}.`;
 }
 
 // --- issuing -------------------------------------------------------------------------------------------
 
-async function submit(text) {
+async function submit(text, via) {
   text = text.trim();
   if (!text) return;
   closeCompletion();
+  const think = thinkTime(); // from the latest scene on screen (or the last answer) to this command
   ivePlay.submittedAt = performance.now();
   ivePlay.lastSkill = text;
+  ivePlay.thinks.push(think);
   showErrors([]);
   $("outcome").textContent = `${text} \u2026`;
-  const answer = await postJSON("/api/skill", { text, known: positions.length });
-  if (answer.errors) { showErrors(answer.errors); return; }
+  $("outcome").className = "pending";
+  const body = { text, known: positions.length, via };
+  if (think !== null) body.think_ms = think;
+  const answer = await postJSON("/api/skill", body);
+  ivePlay.readyAt = performance.now();
+  if (answer.errors) { showErrors(answer.errors); $("outcome").textContent = ""; return; }
   const reply = answer.reply;
   if (!reply.accepted) {
     showErrors(reply.errors);
-    $("outcome").textContent = "";
+    $("outcome").textContent = `\u2717 not understood, nothing was done: ${reply.errors.join("; ")}`;
+    $("outcome").className = "bad";
+    take(answer);
     return;
   }
   // Clear what was submitted, not what was typed since: the history can show this skill (a poll) before
@@ -450,6 +669,7 @@ async function finish() {
   if (answer.errors) { showErrors(answer.errors); return; }
   if (!answer.reply.accepted) { showErrors(answer.reply.errors); return; }
   take(answer);
+  showEnd();
 }
 
 // --- completion of the paper's syntax ------------------------------------------------------------------
