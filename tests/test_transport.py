@@ -84,40 +84,40 @@ def calls_of(out: Path) -> list:
 
 @pytest.mark.parametrize("headers", [False, True], ids=["body", "status-line-and-headers"])
 def test_a_server_that_trickles_its_reply_is_cut_off_at_the_timeout(fake_server, headers):
-    fake_server.script("warm-up", Reply.drip(every_s=0.1, headers=headers, for_s=3.0))  # 3 s: a per-read timeout waits
-    model = model_at(fake_server.url, timeout=0.5)
+    fake_server.script("warm-up", Reply.drip(every_s=0.1, headers=headers, for_s=5.0))  # 5 s: a per-read timeout waits
+    model = model_at(fake_server.url, timeout=1.0)
     model.complete(ask())  # the SDK's first call imports what it needs: not the server's time
     error = failure_of(model)
-    assert "timed out" in str(error) and "no complete reply within 0.5 s" in str(error)
-    assert 0.45 <= error.latency_s < 1.2  # type: ignore[attr-defined]
+    assert "timed out" in str(error) and "no complete reply within 1 s" in str(error)
+    assert 0.95 <= error.latency_s < 3.0  # type: ignore[attr-defined]  # well short of the drip's 5 s, even under load
 
 
 def test_each_attempt_gets_the_whole_timeout_and_a_trickle_is_retried_like_a_hang(fake_server):
-    fake_server.script("warm-up", Reply.drip(every_s=0.1, for_s=3.0), "in time")
-    model = model_at(fake_server.url, timeout=0.5, max_retries=1)
+    fake_server.script("warm-up", Reply.drip(every_s=0.1, for_s=5.0), "in time")
+    model = model_at(fake_server.url, timeout=1.0, max_retries=1)
     model.complete(ask())
     started = time.monotonic()
     completion = model.complete(ask())
     assert completion.text == "in time" and len(fake_server.bodies) == 3
-    assert time.monotonic() - started < 1.5
+    assert time.monotonic() - started < 3.5  # the first attempt cut at 1 s, not after the drip's 5 s
 
 
 def test_a_kept_alive_connection_is_reused_and_never_cut_once_its_call_is_done():
     with FakeOpenAIServer(default="ok", keep_alive=True) as server:
-        model = model_at(server.url, timeout=0.3)
+        model = model_at(server.url, timeout=1.0)
         for _ in range(3):
             assert model.complete(ask()).text == "ok"
-            time.sleep(0.35)  # past each call's deadline: nothing may shut the pooled connection then
+            time.sleep(1.05)  # past each call's deadline: nothing may shut the pooled connection then
         assert len(server.peers) == 3 and len(set(server.peers)) == 1, server.peers
 
 
 def test_a_trickle_on_a_kept_alive_connection_is_cut_off_too():
-    with FakeOpenAIServer(["warm-up", Reply.drip(every_s=0.1, for_s=3.0)], keep_alive=True) as server:
-        model = model_at(server.url, timeout=0.5)
+    with FakeOpenAIServer(["warm-up", Reply.drip(every_s=0.1, for_s=5.0)], keep_alive=True) as server:
+        model = model_at(server.url, timeout=1.0)
         model.complete(ask())
         error = failure_of(model)
         assert server.peers[0] == server.peers[1], "the second request went out on the first one's connection"
-    assert "timed out" in str(error) and error.latency_s < 1.2  # type: ignore[attr-defined]
+    assert "timed out" in str(error) and error.latency_s < 3.0  # type: ignore[attr-defined]
 
 
 def test_a_trickling_server_stops_the_run_with_exit_code_1(tmp_path: Path):

@@ -104,10 +104,10 @@ def usage_of(reported: object) -> Usage:
     if reported is None:
         return Usage()
     if not isinstance(reported, dict):
-        raise ValueError(f"usage is {_quoted(reported)}, expected an object of token counts")
+        raise ValueError(f"usage is {quoted(reported)}, expected an object of token counts")
     details = reported.get("prompt_tokens_details")
     if details is not None and not isinstance(details, dict):
-        raise ValueError(f"usage.prompt_tokens_details is {_quoted(details)}, expected an object")
+        raise ValueError(f"usage.prompt_tokens_details is {quoted(details)}, expected an object")
     return Usage(
         prompt_tokens=_token_count(reported.get("prompt_tokens"), "usage.prompt_tokens"),
         completion_tokens=_token_count(reported.get("completion_tokens"), "usage.completion_tokens"),
@@ -122,10 +122,11 @@ def _token_count(value: object, field: str) -> int:
         return 0
     if isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= MAX_TOKEN_COUNT:
         return value
-    raise ValueError(f"{field} is {_quoted(value)}, expected a whole number of tokens from 0 to {MAX_TOKEN_COUNT:,}")
+    raise ValueError(f"{field} is {quoted(value)}, expected a whole number of tokens from 0 to {MAX_TOKEN_COUNT:,}")
 
 
-def _quoted(value: object, limit: int = 60) -> str:
+def quoted(value: object, limit: int = 60) -> str:
+    """`value` as JSON (else repr), cut to `limit` characters: how a reply's odd field is named in an error."""
     try:
         text = json.dumps(value)
     except (TypeError, ValueError):

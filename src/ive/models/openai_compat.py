@@ -29,7 +29,7 @@ from typing import Any, Literal
 import httpx
 import openai
 
-from .accounting import estimate_cost, usage_of
+from .accounting import estimate_cost, quoted, usage_of
 from .base import ChatRequest, Completion, Message, ModelError, Usage
 
 logger = logging.getLogger(__name__)
@@ -301,7 +301,7 @@ class OpenAIChatModel:
         where = self.base_url or "the OpenAI API"
         if not isinstance(body, dict) or not body.get("choices"):
             raise ModelError(
-                f"{where} returned no choices for model {self.model!r} (got {_quoted(body, 200)}): "
+                f"{where} returned no choices for model {self.model!r} (got {quoted(body, 200)}): "
                 "is base_url an OpenAI-compatible /v1 endpoint?"
             )
         try:
@@ -371,15 +371,7 @@ def _shown(value: object) -> str:
         return "missing"
     kinds = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}
     kind = kinds.get(type(value), "a number")
-    return kind if value is None else f"{kind}, {_quoted(value)}"
-
-
-def _quoted(value: object, limit: int = 60) -> str:
-    try:
-        text = json.dumps(value)
-    except (TypeError, ValueError):
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    return kind if value is None else f"{kind}, {quoted(value)}"
 
 
 def to_openai_message(message: Message) -> dict[str, Any]:
