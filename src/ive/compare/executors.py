@@ -12,6 +12,8 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 from typing import Any
 
+from ive.runs.workers import single_threaded
+
 from .jobs import (
     FAILED,
     RUNNING,
@@ -31,6 +33,7 @@ _worker_queue: Any = None
 
 def _init_worker(updates: Any) -> None:
     global _worker_queue
+    single_threaded()
     _worker_queue = updates
 
 

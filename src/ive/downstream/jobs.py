@@ -27,9 +27,12 @@ _WORLDS: dict[tuple[Any, int], Any] = {}
 
 
 def init_worker() -> None:
-    """A pool worker: one torch thread (3-5x faster than two on a busy 2-core machine)."""
+    """A pool worker: one torch thread (3-5x faster than two on a busy 2-core machine), one BLAS thread."""
     import torch
 
+    from ive.runs.workers import single_threaded
+
+    single_threaded()
     torch.set_num_threads(1)
 
 
