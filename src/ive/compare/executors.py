@@ -118,6 +118,7 @@ def _drain(updates: Any, tracker: Tracker) -> None:
 
 
 def _ray_job(job: Job, updates: Any) -> JobResult:
+    single_threaded()  # a task holds one CPU (num_cpus=1), as a pool worker does
     return run_job(job, updates.put if updates is not None else None)
 
 
