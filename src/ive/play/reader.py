@@ -18,7 +18,15 @@ from typing import Any
 
 from ive.runs.config import ExploreConfig
 from ive.runs.recorder import CONFIG_FILE, FRAMES_DIR, STORE_FILE
-from ive.runs.store import EpisodeRecord, PoseRecord, RunStore, RunStoreError, StepRecord, check_schema
+from ive.runs.store import (
+    EpisodeRecord,
+    PoseRecord,
+    RunStore,
+    RunStoreError,
+    StepRecord,
+    check_schema,
+    closed_if_foreign,
+)
 from ive.runs.summary import read_metrics
 from ive.scene.graph import SceneGraphError, parse_recorded
 
@@ -99,15 +107,9 @@ class RunReader:
             raise RunStoreError(f"no run store at {path}: is it a run directory written by `ive explore`?")
         self.config = ExploreConfig.load(self.run_dir / CONFIG_FILE)
         db = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
-        try:
+        with closed_if_foreign(db, path):
             db.execute("PRAGMA query_only = ON")
             check_schema(db, path)  # a foreign or damaged file is named as such, not met mid-page
-        except sqlite3.DatabaseError as error:
-            db.close()
-            raise RunStoreError(f"{path} is not a readable run store: {error}") from None
-        except RunStoreError:
-            db.close()
-            raise
         self.store = RunStore(db, path)
         self.method = self.store.get_meta("method", "")
         self.positions: list[Position] = []

@@ -232,18 +232,12 @@ class RunStore:
             db = sqlite3.connect(path, isolation_level=None)
         except sqlite3.Error as error:
             raise RunStoreError(f"cannot open the run store {path}: {error}") from None
-        try:
+        with closed_if_foreign(db, path):
             if existing:
                 check_schema(db, path)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")
             db.executescript(SCHEMA)
-        except sqlite3.DatabaseError as error:
-            db.close()
-            raise RunStoreError(f"{path} is not a readable run store: {error}") from None
-        except RunStoreError:
-            db.close()
-            raise
         return cls(db, path)
 
     def close(self) -> None:
@@ -466,6 +460,20 @@ def _publish(draft: Path, path: Path) -> None:
         if path.exists():
             raise FileExistsError(path) from None
         os.replace(draft, path)
+
+
+@contextlib.contextmanager
+def closed_if_foreign(db: sqlite3.Connection, path: Path) -> Iterator[None]:
+    """Close `db` and raise RunStoreError when what runs inside finds `path` is no run store (garbage, a
+    foreign database, this store's tables with other columns)."""
+    try:
+        yield
+    except sqlite3.DatabaseError as error:
+        db.close()
+        raise RunStoreError(f"{path} is not a readable run store: {error}") from None
+    except RunStoreError:
+        db.close()
+        raise
 
 
 def check_schema(db: sqlite3.Connection, path: Path) -> None:
