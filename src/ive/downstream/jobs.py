@@ -285,6 +285,12 @@ def result_path(out: Path, job: Any) -> Path:
     return out / "jobs" / f"{job.key}.json"
 
 
+def finished_results(out: Path, jobs: Sequence[Any]) -> dict[str, dict[str, Any]]:
+    """The results on disk of those of `jobs` that finished, by key."""
+    results = {job.key: read_result(out, job) for job in jobs}
+    return {key: result for key, result in results.items() if result is not None}
+
+
 def read_result(out: Path, job: Any) -> dict[str, Any] | None:
     path = result_path(out, job)
     if not path.is_file():

@@ -368,8 +368,7 @@ def run_protocol(
     planned = plan_jobs(config, everyone, budget)
     clock = time.perf_counter()
     if report_only:
-        finished = {job.key: job_code.read_result(out, job) for job in planned}
-        results, failed = {key: r for key, r in finished.items() if r is not None}, {}
+        results, failed = job_code.finished_results(out, planned), {}
     else:
         results, failed = run_jobs(context, planned, config.workers, on_progress)
     seconds["jobs"] = time.perf_counter() - clock
@@ -392,15 +391,9 @@ def run_jobs(
     error of each job that failed (recorded, not fatal: the others go on, and a rerun retries it)."""
     from . import jobs as job_code
 
-    results: dict[str, dict[str, Any]] = {}
+    results = job_code.finished_results(context.out, jobs)
     failed: dict[str, str] = {}
-    pending = []
-    for job in jobs:
-        done = job_code.read_result(context.out, job)
-        if done is not None:
-            results[job.key] = done
-        else:
-            pending.append(job)
+    pending = [job for job in jobs if job.key not in results]
     total = sum(j.weight for j in jobs)
     finished = sum(j.weight for j in jobs if j.key in results)
 
