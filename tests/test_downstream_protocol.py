@@ -127,6 +127,24 @@ def test_jobs_cover_every_explorer_learner_variant_and_budget():
     assert Job("bc", "ive-seed0", 50, 0, "retrieval", "goal").key == "bc-ive-seed0-b50-retrieval-goal"
 
 
+def test_jobs_run_the_control_first_then_the_world_models_then_the_policies_then_the_scaling_curves():
+    from ive.downstream.protocol import Explorer
+
+    config = ProtocolConfig(train_seeds=1, scaling_budgets=(50,))
+    explorers = [Explorer(m, 0, "", f"{m}-seed0", 420, 400, 1) for m in ("ive", "random")]
+    control = Explorer("planner", 0, "", "planner-seed0", 400, 400, 1, control=True)
+    order = [(j.task, j.explorer, j.budget) for j in plan_jobs(config, [*explorers, control], 400)]
+    first = {kind: next(i for i, item in enumerate(order) if test(item)) for kind, test in {
+        "control": lambda item: item[1] == "planner-seed0",
+        "wm": lambda item: item[0] == "wm",
+        "explorer policy": lambda item: item[0] == "bc" and item[1] != "planner-seed0",
+        "scaling": lambda item: item[2] == 50,
+    }.items()}  # fmt: skip
+    assert order[0] == ("codec", "", 0)
+    assert first["control"] < first["wm"] < first["explorer policy"] < first["scaling"]
+    assert all(item[2] == 400 for item in order[1 : first["scaling"]])
+
+
 def test_a_different_protocol_in_the_same_directory_is_refused(tmp_path):
     from ive.downstream.protocol import claim
 

@@ -285,8 +285,10 @@ def main_budget(config: ProtocolConfig, explorers: Sequence[Explorer]) -> int:
 
 
 def plan_jobs(config: ProtocolConfig, explorers: Sequence[Explorer], budget: int) -> list[Job]:
-    """Every job, main budget first (so the main tables fill in first), without duplicates. The scaling curves
-    take the world model and the first learner's goal-conditioned policy only."""
+    """Every job without duplicates, in the order a long run that is stopped early should have done them: the
+    main budget first (so the main tables fill in first), and there the positive control's policies (which say
+    whether a learner can learn at all), then every explorer's world model, then their policies. The scaling
+    curves come last and take the world model and the first learner's goal-conditioned policy only."""
     jobs: dict[str, Job] = {}
     bc = config.bc
 
@@ -306,11 +308,15 @@ def plan_jobs(config: ProtocolConfig, explorers: Sequence[Explorer], budget: int
 
     if "wm" in config.tasks:
         add(CODEC_JOB)
-    for explorer in explorers:
-        if "wm" in config.tasks and not explorer.control:
+    if "bc" in config.tasks:
+        for explorer in (e for e in explorers if e.control):
+            policies(explorer, budget, config.train_seeds, bc.learners, bc.variants)
+    if "wm" in config.tasks:
+        for explorer in (e for e in explorers if not e.control):
             for t in range(config.train_seeds):
                 add(Job("wm", explorer.slug, budget, t))
-        if "bc" in config.tasks:
+    if "bc" in config.tasks:
+        for explorer in explorers:
             policies(explorer, budget, config.train_seeds, bc.learners, bc.variants)
     for explorer in explorers:
         if explorer.method not in config.scaling_methods or explorer.control:
