@@ -258,8 +258,10 @@ def test_a_world_of_ones_own_passes_check_robot_and_is_explored_by_name(plugins:
     check = (
         "from my_worlds import noisy_tabletop\nfrom ive.runs import WorldConfig\nfrom ive.testing import check_robot\n"
         "world = noisy_tabletop(WorldConfig(), 0)\ncheck_robot(world)\n"
-        "a, b = world.observe().views['top'].depth, world.observe().views['top'].depth\n"
-        "assert (a != b).mean() > 0.5, 'the depth noise is not there'\nworld.close()\nprint('checked')\n"
+        "noisy, true = world.observe().views['top'].depth, world.unwrapped.observe().views['top'].depth\n"
+        "assert (noisy != true).mean() > 0.5, 'the depth noise is not there'\n"
+        "assert (noisy == world.observe().views['top'].depth).all(), 'the same scene, other noise'\n"
+        "world.close()\nprint('checked')\n"
     )
     assert "checked" in ok(run(plugins, None, code=check)).stdout
     out = tmp_path / "run"
@@ -269,6 +271,46 @@ def test_a_world_of_ones_own_passes_check_robot_and_is_explored_by_name(plugins:
     unknown = run(plugins, None, "explore", "--world", "noisy-depth", "--steps", "5", "--out", str(tmp_path / "no"))
     assert unknown.returncode != 0 and "noisy-depth" in unknown.stdout + unknown.stderr
     assert "Traceback" not in unknown.stdout + unknown.stderr
+
+
+def test_a_wrapped_world_resumes_exactly_as_its_uninterrupted_run(plugins: Path, tmp_path: Path) -> None:
+    """`WorldWrapper` forwards the tabletop's exact state, so a run interrupted twice (mid-episode) and resumed
+    records what the uninterrupted run records, interaction for interaction, poses bit for bit."""
+    options = ("--world", "noisy-depth", "--steps", "12", "--episode-length", "7", "--seed", "3", "--no-frames")
+    whole = tmp_path / "whole"
+    ok(run(plugins, "my_worlds", "explore", *options, "--out", str(whole)))
+    cut = tmp_path / "cut"
+    interrupt = (
+        "import sys; import my_worlds\n"
+        "from ive.methods import config_for, explore, resume\n"
+        "def stop_at(step):\n"
+        "    def stop(progress):\n"
+        "        if progress.step >= step: raise KeyboardInterrupt\n"
+        "    return stop\n"
+        "try:\n"
+        "    explore(config_for('ive', kind='noisy-depth', steps=12, episode_length=7, seed=3, save_frames=False),"
+        " sys.argv[1], stop_at(4))\n"
+        "except KeyboardInterrupt:\n"
+        "    pass\n"
+        "try:\n"
+        "    resume(sys.argv[1], stop_at(9))\n"
+        "except KeyboardInterrupt:\n"
+        "    pass\n"
+    )
+    ok(run(plugins, None, str(cut), code=interrupt))
+    assert len(skills_of(cut)) == 9
+    resumed = ok(run(plugins, "my_worlds", "explore", "--resume", str(cut)))
+    assert "inexact" not in (resumed.stdout + resumed.stderr).lower()
+
+    def record(out: Path) -> list[tuple]:
+        with sqlite3.connect(out / "run.sqlite") as db:
+            columns = "step, episode, cycle, skill, succeeded, outcome, agent_before, agent_graph, eval_graph, poses"
+            return list(db.execute(f"SELECT {columns} FROM steps ORDER BY step"))
+
+    assert len(record(whole)) == 12
+    assert record(cut) == record(whole)
+    with sqlite3.connect(cut / "run.sqlite") as db:
+        assert not db.execute("SELECT value FROM meta WHERE key = 'inexact_resumes'").fetchall()
 
 
 # --- a method ----------------------------------------------------------------------------------

@@ -30,6 +30,7 @@ from ive.runs.store import RunStore
 from ive.sim import TabletopEnv
 from ive.sim.env import StateError
 from ive.testing import FakeOpenAIServer
+from ive.world import RestorableWorld, WorldWrapper
 
 OBJECTS = ("yellow block", "white heart", "blue ring", "red round", "green star")  # the vima5 preset
 CELLS = ("B3", "C7", "D5", "A9")
@@ -319,3 +320,26 @@ def test_a_world_without_exact_state_still_resumes_from_poses(tmp_path: Path, ca
     with RunStore.open(out / "run.sqlite") as store:
         assert store.count_steps() == 4 and store.snapshot().world is None
         assert [r["step"] for r in store.get_meta("inexact_resumes")] == [2]
+
+
+def test_a_wrapper_claims_no_exact_state_its_world_lacks(tmp_path: Path, caplog):
+    """`WorldWrapper` forwards save_state/restore_state only to a world that has them: around one that has
+    none, a run records no state and resumes from the poses, with the warning, instead of failing."""
+
+    class PosesOnly(WorldWrapper):
+        save_state = restore_state = None  # type: ignore[assignment]
+
+    with TabletopEnv("vima5", seed=0) as env:
+        inner = PosesOnly(env)
+        assert not isinstance(inner, RestorableWorld)
+        world = WorldWrapper(inner)
+        with pytest.raises(ValueError, match="PosesOnly cannot save its exact state"):
+            world.save_state()
+        out = tmp_path / "run"
+        with pytest.raises(Interrupted):
+            explore(config_for("ive", steps=4, save_frames=False), out, interrupted_at([2]), robot=world)
+        with caplog.at_level(logging.WARNING):
+            resume(out, robot=world)
+    assert "from the recorded poses" in caplog.text
+    with RunStore.open(out / "run.sqlite") as store:
+        assert store.count_steps() == 4 and store.snapshot().world is None

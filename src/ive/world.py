@@ -10,6 +10,8 @@ Two protocols, and the plain data types they exchange:
 - `RestorableWorld`: a `GroundTruth` that can also save its exact state and be put back in it, which
   is what makes a resumed run continue exactly as an uninterrupted one would (optional: a world
   without it still runs and resumes, from recorded poses, approximately).
+- `RobotWrapper`, `WorldWrapper`: a robot or a world with something changed, every other member forwarded
+  (exact state included), as Gymnasium's ``Wrapper``.
 - `RendersViews`: a world that can render its camera views at another image size, for the views a
   model is shown (`--image-size`); `ModelViewRobot` puts such views into each `Observation`
   (`Observation.model_views`), upsampling the world's own views where it cannot render them.
@@ -354,6 +356,91 @@ class RestorableWorld(GroundTruth, Protocol):
     def restore_state(self, state: bytes) -> None: ...
 
 
+# --- wrappers ------------------------------------------------------------------------------------------
+
+
+class RobotWrapper:
+    """A `Robot` that is another robot with something changed, as Gymnasium's ``Wrapper`` is an env: every
+    member is forwarded to `robot`, so a subclass overrides only what it changes (``observe``, say).
+
+    `WorldWrapper` does the same for a whole world, ground truth and exact state included.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.robot = robot
+
+    @property
+    def unwrapped(self) -> Robot:
+        """The innermost robot, under every wrapper."""
+        inner = self.robot
+        return inner.unwrapped if isinstance(inner, RobotWrapper) else inner
+
+    @property
+    def objects(self) -> tuple[str, ...]:
+        return self.robot.objects
+
+    def observe(self) -> Observation:
+        return self.robot.observe()
+
+    def pick_place(
+        self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
+    ) -> PickPlaceResult:
+        return self.robot.pick_place(pick_xy, place_xy, rotation)
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} of {self.robot!r}>"
+
+
+class WorldWrapper(RobotWrapper):
+    """A `GroundTruth` (and `RestorableWorld`) that is `world` with something changed: every member of both
+    protocols is forwarded, so a wrapper keeps what the world can do, exact resume included, and a subclass
+    overrides only what it changes.
+
+    - ``save_state`` / ``restore_state`` forward to a `RestorableWorld` and raise ValueError for any other
+      world, which a run takes as "no exact state" (it resumes from the recorded poses). A wrapper with state
+      of its own that decides what happens next (a noise generator, say) saves it beside the world's, or
+      draws it from the scene instead, or its resumed runs are not exact.
+    - ``render_views`` is not forwarded: a wrapper that changes what ``observe`` shows would show a model
+      the unchanged views. A wrapper defines it where the views it renders are what it observes.
+    """
+
+    def __init__(self, world: GroundTruth) -> None:
+        super().__init__(world)
+        self.world = world
+
+    @property
+    def workspace(self) -> Workspace:
+        return self.world.workspace
+
+    def reset(self, seed: int | None = None) -> Observation:
+        """Reset the world to `seed`'s layout, and return this wrapper's observation of it."""
+        self.world.reset(seed)
+        return self.observe()
+
+    def object_poses(self) -> Mapping[str, ObjectPose]:
+        return self.world.object_poses()
+
+    def evaluation_graph(self, *args: object, **kwargs: object) -> SceneGraph:
+        """The world's evaluation graph, with whatever the world takes (the tabletop: an oracle's name)."""
+        return self.world.evaluation_graph(*args, **kwargs)  # type: ignore[call-arg]
+
+    def restore_poses(self, poses: Mapping[str, tuple[Sequence[float], Sequence[float]]]) -> None:
+        self.world.restore_poses(poses)
+
+    def close(self) -> None:
+        self.world.close()
+
+    def save_state(self) -> bytes:
+        if not isinstance(self.world, RestorableWorld):
+            raise ValueError(f"{type(self.world).__name__} cannot save its exact state (it is no RestorableWorld)")
+        return self.world.save_state()
+
+    def restore_state(self, state: bytes) -> None:
+        if not isinstance(self.world, RestorableWorld):
+            raise ValueError(f"{type(self.world).__name__} cannot restore an exact state (it is no RestorableWorld)")
+        self.world.restore_state(state)
+
+
 # --- the views a model is shown ----------------------------------------------------------------------
 
 ImageSize = tuple[int, int]
@@ -432,7 +519,7 @@ def resize_view(view: CameraView, size: ImageSize) -> CameraView:
     )
 
 
-class ModelViewRobot:
+class ModelViewRobot(RobotWrapper):
     """A `Robot` whose observations also carry every view at `size` for a model (`Observation.model_views`).
 
     The views are rendered by the world at the moment of the observation when it `RendersViews`, else
@@ -442,15 +529,11 @@ class ModelViewRobot:
     """
 
     def __init__(self, robot: Robot, size: ImageSize) -> None:
-        self.robot = robot
+        super().__init__(robot)
         self.size = check_image_size(size)
         self.upsampled = not isinstance(robot, RendersViews)
         self._last: tuple[Observation, Observation] | None = None
         self._warned = False
-
-    @property
-    def objects(self) -> tuple[str, ...]:
-        return self.robot.objects
 
     def observe(self) -> Observation:
         """The world's observation, with its views at `size` in `model_views`."""
@@ -465,11 +548,6 @@ class ModelViewRobot:
         extended = Observation(seen.views, seen.objects, views)
         self._last = (seen, extended)
         return extended
-
-    def pick_place(
-        self, pick_xy: tuple[float, float], place_xy: tuple[float, float], rotation: float = 0.0
-    ) -> PickPlaceResult:
-        return self.robot.pick_place(pick_xy, place_xy, rotation)
 
     def _warn(self, seen: Observation) -> None:
         if self._warned:
