@@ -324,3 +324,14 @@ def test_the_loop_records_each_call_of_a_failing_module_once(replies, calls, sou
     assert [call.request for call in plan.calls] == model.requests
     assert [(call.module, call.attempt) for call in plan.calls] == calls
     assert robot.picks == []  # a cycle with budget 0 executes nothing
+
+
+def test_an_explorer_without_reseed_is_refused_by_name_before_the_loop_runs():
+    class ProposesOnly:  # what an explorer written before `reseed` joined the protocol looks like
+        def propose(self, context):
+            raise AssertionError("never asked")
+
+    model = ScriptedChatModel([])
+    robot = StillRobot(OBSERVATION)
+    with pytest.raises(TypeError, match="ProposesOnly is no ive.agent.types.Explorer: it has no reseed"):
+        ExplorationLoop(robot, VLMDescriber(model, OBJECTS), ProposesOnly(), None, ActionTools(robot), Memory())

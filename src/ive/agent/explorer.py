@@ -6,7 +6,7 @@ of simulators (a grid-overlay image arrives as data), memory internals or the lo
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -120,6 +120,9 @@ class VLMExplorer:
         if grid is None and self.grid_renderer is not None:
             grid = self.grid_renderer(context.observation)
         return parts if grid is None else (*parts, grid_image_part(grid))
+
+    def reseed(self, seed: Sequence[int] | int) -> None:
+        """Nothing to reseed: what varies is the model's reply, which record/replay makes repeatable."""
 
     def propose(self, context: ExplorerContext) -> Proposal:
         """A `Proposal` for `context`; raises `ModuleFailed` when no reply could be used."""

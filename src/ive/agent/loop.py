@@ -189,6 +189,11 @@ class ExplorationLoop:
         effects: LearnsFromSkills | None = None,
         seed: int = 0,
     ) -> None:
+        if not isinstance(explorer, Explorer):
+            missing = [name for name in ("propose", "reseed") if not callable(getattr(explorer, name, None))]
+            raise TypeError(
+                f"{type(explorer).__name__} is no ive.agent.types.Explorer: it has no {' or '.join(missing)}"
+            )
         self.robot = robot
         self.describer = describer
         self.explorer = explorer
@@ -262,8 +267,7 @@ class ExplorationLoop:
 
     def plan(self, observation: Observation, current: SceneGraph, step: int = 0) -> CyclePlan:
         """Retrieve, propose, verify and replan: decide which skills this cycle executes."""
-        if hasattr(self.explorer, "reseed"):
-            self.explorer.reseed([self.seed, step])
+        self.explorer.reseed([self.seed, step])
         retrieved = self._retrieve(current)
         attempts: list[Attempt] = []
         feedback: list[Feedback] = []

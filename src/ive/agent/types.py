@@ -8,7 +8,8 @@ The whole API a module implementer must know:
 
 - `Describer.describe(observation) -> SceneGraph`: the Scene Describer (paper, Sec. Scene Describer).
 - `Explorer.propose(ExplorerContext) -> Proposal`: imagine a novel scene graph and at most N skills
-  that reach it (paper, Sec. Explorer).
+  that reach it (paper, Sec. Explorer); `Explorer.reseed(seed)`: draw what it draws at random from
+  `seed` from now on (what makes a resumed run repeat the uninterrupted one).
 - `Verifier.verify(VerifierContext) -> Verdict`: judge a proposal from the recent transition history
   (paper, Sec. Verifier).
 - A module that cannot produce an answer raises `ModuleFailed` (never anything else for bad model
@@ -201,15 +202,23 @@ class Describer(Protocol):
 
 
 @runtime_checkable
+@runtime_checkable
 class Explorer(Protocol):
     """The Explorer: imagines a novel next scene graph and the skills that should reach it.
 
-    ``propose(context)`` returns a `Proposal` whose desired graph keeps ``context.current``'s objects
-    and whose skills are at most the explorer's N; call it once per plan, again with
-    ``context.feedback`` extended after each rejection. Raises `ModuleFailed` when it cannot.
+    - ``propose(context)`` returns a `Proposal` whose desired graph keeps ``context.current``'s objects
+      and whose skills are at most the explorer's N; call it once per plan, again with
+      ``context.feedback`` extended after each rejection. Raises `ModuleFailed` when it cannot.
+    - ``reseed(seed)``: draw every random choice from `seed` (an int or a sequence of ints) from now on,
+      and forget anything cached from earlier draws. The loop calls it before each plan with (run seed,
+      step), so a plan depends on the run's seed, its step and what the explorer learned, never on how
+      many draws came before: what makes a resumed run plan as the uninterrupted one did. An explorer
+      that draws nothing at random does nothing.
     """
 
     def propose(self, context: ExplorerContext) -> Proposal: ...
+
+    def reseed(self, seed: Sequence[int] | int) -> None: ...
 
 
 @runtime_checkable
