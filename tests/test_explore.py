@@ -215,18 +215,18 @@ def test_the_symbolic_verifier_rejects_what_the_action_tools_cannot_plan():
     from ive.agent.types import Proposal, VerifierContext
     from ive.perception import describe_relations
     from ive.sim import TabletopEnv
-    from ive.tools import ActionTools, Skill
+    from ive.tools import DEFAULT_TOOLS, ActionTools
 
     with TabletopEnv(preset="vima5", seed=0) as env:
         tools = ActionTools(env, env.workspace, seed=0)
-        assert tools.execute(Skill("relation", "green star", ("Stacked On", "yellow block"))).succeeded
+        assert tools.execute(DEFAULT_TOOLS.skill("relation", "green star", "Stacked On", "yellow block")).succeeded
         observation = env.observe()
         current = describe_relations(observation, env.objects)
         verifier = SymbolicVerifier(SkillEffectModel(), feasible=ToolFeasibility(tools.plan, env.workspace))
-        covered = Skill("relation", "white heart", ("Stacked On", "yellow block"))
+        covered = DEFAULT_TOOLS.skill("relation", "white heart", "Stacked On", "yellow block")
         verdict = verifier.verify(VerifierContext(current, observation, Proposal(None, (covered,), ""), ()))
         assert not verdict.approved and "cannot carry it out" in verdict.reason
-        free = Skill("relation", "white heart", ("Stacked On", "green star"))
+        free = DEFAULT_TOOLS.skill("relation", "white heart", "Stacked On", "green star")
         assert verifier.verify(VerifierContext(current, observation, Proposal(None, (free,), ""), ())).approved
 
 

@@ -38,7 +38,7 @@ from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory
 from ive.sim import TabletopEnv
 from ive.testing import ScriptedChatModel
-from ive.tools import DEFAULT_TOOLS, Skill
+from ive.tools import DEFAULT_TOOLS
 
 runner = CliRunner()
 VIMA5 = ("yellow block", "white heart", "blue ring", "red round", "green star")
@@ -114,9 +114,11 @@ def test_text_only_modules_send_no_image_and_the_scene_after_the_papers_prompt(s
     describer = VLMDescriber(model, VIMA5, scene_text=scene)
     describer.describe(stacked)
     explorer = VLMExplorer(model, VIMA5, DEFAULT_TOOLS, 3, scene_text=scene)
-    rejected = Feedback(Proposal(None, (Skill("arrange", "red round", ()),)), Verdict(False, "the round rolls"))
+    rejected = Feedback(
+        Proposal(None, (DEFAULT_TOOLS.skill("arrange", "red round"),)), Verdict(False, "the round rolls")
+    )
     explorer.propose(ExplorerContext(current, stacked, feedback=(rejected,)))
-    proposal = Proposal(current, (Skill("arrange", "red round", ()),))
+    proposal = Proposal(current, (DEFAULT_TOOLS.skill("arrange", "red round"),))
     VLMVerifier(model, VIMA5, DEFAULT_TOOLS, scene_text=scene).verify(VerifierContext(current, stacked, proposal))
     describe, explore, verify = (request.messages[0] for request in model.requests)
     assert all(not message.images for message in (describe, explore, verify))

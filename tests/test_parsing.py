@@ -15,7 +15,7 @@ from ive.agent import (
 )
 from ive.agent.parsing import blocks
 from ive.scene import NEAR, STACKED_ON, Relation, SceneGraph
-from ive.tools import Skill
+from ive.tools import DEFAULT_TOOLS
 
 OBJECTS = ["yellow block", "white heart", "blue ring", "red round"]
 CURRENT = SceneGraph(OBJECTS, [("yellow block", NEAR, "white heart")])
@@ -142,8 +142,8 @@ move(red round, B8)
 def test_explorer_reads_scratch_pad_desired_graph_and_skills():
     proposal = parse_explorer_reply(EXPLORER_WELL_FORMED, OBJECTS, CURRENT)
     assert proposal.skills == (
-        Skill("relation", "blue ring", (STACKED_ON, "yellow block")),
-        Skill("grid", "red round", ("B8",)),
+        DEFAULT_TOOLS.skill("relation", "blue ring", STACKED_ON, "yellow block"),
+        DEFAULT_TOOLS.skill("grid", "red round", "B8"),
     )
     assert proposal.desired == CURRENT.with_edges(
         [("yellow block", NEAR, "white heart"), ("blue ring", STACKED_ON, "yellow block")]
@@ -192,8 +192,8 @@ Relations: <red_round, near, blue_ring>
 Let me know if you want another plan."""
     proposal = parse_explorer_reply(reply, OBJECTS, CURRENT)
     assert proposal.skills == (
-        Skill("relation", "red round", ("To The Left Of", "blue ring")),
-        Skill("arrange", "white heart"),
+        DEFAULT_TOOLS.skill("relation", "red round", "To The Left Of", "blue ring"),
+        DEFAULT_TOOLS.skill("arrange", "white heart"),
     )
     assert proposal.desired.edges == (Relation("blue ring", NEAR, "red round"),)
     assert "has not been near" in proposal.reasoning
@@ -202,7 +202,7 @@ Let me know if you want another plan."""
 def test_explorer_truncated_reply_keeps_the_complete_skills_and_reports_the_cut_one():
     reply = EXPLORER_WELL_FORMED.split("move(red round")[0] + "move(red rou"
     proposal = parse_explorer_reply(reply, OBJECTS, CURRENT)
-    assert proposal.skills == (Skill("relation", "blue ring", (STACKED_ON, "yellow block")),)
+    assert proposal.skills == (DEFAULT_TOOLS.skill("relation", "blue ring", STACKED_ON, "yellow block"),)
     assert any("move(red rou" in p for p in proposal.problems)
 
 
@@ -225,14 +225,14 @@ def test_explorer_cuts_the_plan_to_at_most_n_skills():
 def test_explorer_without_a_desired_graph_still_proposes_its_skills():
     reply = EXPLORER_WELL_FORMED.split("Predict (Desired)")[0] + "<start_action_sequence>\narrange(red round)\n"
     proposal = parse_explorer_reply(reply, OBJECTS, CURRENT)
-    assert proposal.desired is None and proposal.skills == (Skill("arrange", "red round"),)
+    assert proposal.desired is None and proposal.skills == (DEFAULT_TOOLS.skill("arrange", "red round"),)
     assert any("desired scene graph" in p for p in proposal.problems)
 
 
 def test_explorer_without_the_action_tags_reads_skill_lines_from_the_reply():
     reply = "I will do this:\nmove(blue ring, Stacked On, red round)\nThat makes a new stack."
     proposal = parse_explorer_reply(reply, OBJECTS, CURRENT)
-    assert proposal.skills == (Skill("relation", "blue ring", (STACKED_ON, "red round")),)
+    assert proposal.skills == (DEFAULT_TOOLS.skill("relation", "blue ring", STACKED_ON, "red round"),)
     assert any("no <start_action_sequence>" in p for p in proposal.problems)
 
 

@@ -50,18 +50,31 @@ def test_the_papers_three_forms_are_typed_skills():
 
 
 def test_canonical_text_is_the_papers_call_syntax():
-    assert str(Skill("relation", "yellow block", ("Stacked On", "red round"))) == (
+    assert str(DEFAULT_TOOLS.skill("relation", "yellow block", "Stacked On", "red round")) == (
         "move(yellow block, Stacked On, red round)"
     )
-    assert str(Skill("grid", "yellow block", ("B8",))) == "move(yellow block, B8)"
-    assert str(Skill("arrange", "yellow block")) == "arrange(yellow block)"
+    assert str(DEFAULT_TOOLS.skill("grid", "yellow block", "B8")) == "move(yellow block, B8)"
+    assert str(DEFAULT_TOOLS.skill("arrange", "yellow block")) == "arrange(yellow block)"
+
+
+def test_a_skills_text_is_its_own_whatever_registry_was_built_last():
+    """The text comes from the skill's own tool (its vocabulary), not from a registry built elsewhere."""
+    move = DEFAULT_TOOLS.skill("grid", "yellow block", "B8")
+    ToolRegistry([ToolSpec("grid", "put", (ObjectParam("obj_a"),))])  # another vocabulary reuses the name
+    assert str(move) == "move(yellow block, B8)"
+    assert str(Skill("grid", "yellow block", ("B8",))) == "grid(yellow block, B8)"  # no spec: its tool's name
+    assert Skill("grid", "yellow block", ("B8",)) == move  # the same call, however it was made
+    with pytest.raises(ValueError, match="takes 1 argument"):
+        DEFAULT_TOOLS.skill("grid", "yellow block", "B8", "C9")
 
 
 def test_target_is_the_reference_object_of_a_relation_skill():
-    assert Skill("relation", "yellow block", ("Behind", "red round")).target == "red round"
-    assert Skill("grid", "yellow block", ("B8",)).target is None
-    assert Skill("arrange", "yellow block").target is None
-    assert Skill("relation", "yellow block", ("Behind", "red round")).objects == ("yellow block", "red round")
+    behind = DEFAULT_TOOLS.skill("relation", "yellow block", "Behind", "red round")
+    assert behind.target == "red round"
+    assert DEFAULT_TOOLS.skill("grid", "yellow block", "B8").target is None
+    assert DEFAULT_TOOLS.skill("arrange", "yellow block").target is None
+    assert behind.objects == ("yellow block", "red round")
+    assert one("move(yellow block, Behind, red round)").target == "red round"  # parsed skills know it too
 
 
 # --- as models actually write them -------------------------------------------------------------
@@ -320,10 +333,10 @@ def test_object_names_resolve_to_the_scenes_canonical_spelling():
 
 _objects = st.sampled_from(OBJECTS)
 _relation_skills = st.builds(
-    lambda a, r, b: Skill("relation", a, (r, b)), _objects, st.sampled_from(RELATIONS), _objects
+    lambda a, r, b: DEFAULT_TOOLS.skill("relation", a, r, b), _objects, st.sampled_from(RELATIONS), _objects
 ).filter(lambda s: s.obj != s.target)
-_grid_skills = st.builds(lambda a, c: Skill("grid", a, (c,)), _objects, st.sampled_from(Workspace.cells()))
-_arrange_skills = st.builds(lambda a: Skill("arrange", a), _objects)
+_grid_skills = st.builds(lambda a, c: DEFAULT_TOOLS.skill("grid", a, c), _objects, st.sampled_from(Workspace.cells()))
+_arrange_skills = st.builds(lambda a: DEFAULT_TOOLS.skill("arrange", a), _objects)
 
 
 @given(st.lists(st.one_of(_relation_skills, _grid_skills, _arrange_skills), max_size=8))
@@ -344,11 +357,11 @@ def test_parse_of_format_is_identity_for_any_scene_names(names, data):
     """Object names as a scene may spell them ("letter T", "the cup", "Stacked"): canonical text reads back."""
     objects = st.sampled_from(names)
     skill = st.one_of(
-        st.builds(lambda a, r, b: Skill("relation", a, (r, b)), objects, st.sampled_from(RELATIONS), objects).filter(
-            lambda s: s.obj != s.target
-        ),
-        st.builds(lambda a, c: Skill("grid", a, (c,)), objects, st.sampled_from(Workspace.cells())),
-        st.builds(lambda a: Skill("arrange", a), objects),
+        st.builds(
+            lambda a, r, b: DEFAULT_TOOLS.skill("relation", a, r, b), objects, st.sampled_from(RELATIONS), objects
+        ).filter(lambda s: s.obj != s.target),
+        st.builds(lambda a, c: DEFAULT_TOOLS.skill("grid", a, c), objects, st.sampled_from(Workspace.cells())),
+        st.builds(lambda a: DEFAULT_TOOLS.skill("arrange", a), objects),
     )
     skills = data.draw(st.lists(skill, max_size=6))
     parsed = parse_skills(format_skills(skills), names)

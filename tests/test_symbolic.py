@@ -10,10 +10,10 @@ from ive.perception import DETAILED_RELATIONS
 from ive.scene import SceneGraph
 from ive.scene.memory import Memory
 from ive.sim import TabletopEnv
-from ive.tools import Skill
+from ive.tools import DEFAULT_TOOLS, Skill
 
 OBJECTS = ["a", "b", "c"]
-STACK_A_ON_B = Skill("relation", "a", ("Stacked On", "b"))
+STACK_A_ON_B = DEFAULT_TOOLS.skill("relation", "a", "Stacked On", "b")
 
 
 def detailed(relations: str) -> SceneGraph:
@@ -45,9 +45,9 @@ def test_success_is_learnt_per_surface_and_sharpened_per_object() -> None:
     untried = effects.success_rate(STACK_A_ON_B, graph)
     for _ in range(4):
         effects.observe(graph, STACK_A_ON_B, graph, succeeded=False)
-    c_on_b = Skill("relation", "c", ("Stacked On", "b"))
+    c_on_b = DEFAULT_TOOLS.skill("relation", "c", "Stacked On", "b")
     assert effects.success_rate(STACK_A_ON_B, graph) < effects.success_rate(c_on_b, graph) < untried
-    on_c = Skill("relation", "a", ("Stacked On", "c"))
+    on_c = DEFAULT_TOOLS.skill("relation", "a", "Stacked On", "c")
     assert effects.success_rate(on_c, graph) == pytest.approx(untried)
 
 

@@ -27,13 +27,13 @@ from ive.models.base import ModelError
 from ive.scene import NEAR, STACKED_ON, SceneGraph
 from ive.scene.memory import Memory
 from ive.testing import ScriptedChatModel, StillRobot
-from ive.tools import ARRANGE_TOOL, RELATION_TOOL, ActionTools, Skill, ToolRegistry
+from ive.tools import ARRANGE_TOOL, DEFAULT_TOOLS, RELATION_TOOL, ActionTools, ToolRegistry
 from ive.world import CameraView, Observation
 
 OBJECTS = ["yellow block", "white heart", "red round"]
 CURRENT = SceneGraph(OBJECTS, [("yellow block", NEAR, "white heart")])
 DESIRED = CURRENT.with_edges([("yellow block", STACKED_ON, "red round")])
-PLAN = (Skill("relation", "yellow block", (STACKED_ON, "red round")),)
+PLAN = (DEFAULT_TOOLS.skill("relation", "yellow block", STACKED_ON, "red round"),)
 
 GRAPH_REPLY = (
     "<start_graph>\nNodes: yellow block, white heart, red round\n"

@@ -50,7 +50,7 @@ class ArrangeTool(Tool):
         return Cleared()
 
     def skills(self, obj: str, objects: Sequence[str]) -> list[Skill]:
-        return [Skill(self.name, obj)]
+        return [self.spec.skill(obj)]
 
 
 def check_arranged(before: Perception, after: Perception, skill: Skill, plan: DropPoint) -> str | None:

@@ -52,12 +52,12 @@ class GridTool(Tool):
         return AtPoint(self.workspace.cell_center(skill.args[0]))
 
     def skills(self, obj: str, objects: Sequence[str]) -> list[Skill]:
-        return [Skill(self.name, obj, (cell,)) for cell in self.workspace.cells()]
+        return [self.spec.skill(obj, cell) for cell in self.workspace.cells()]
 
     def candidates(self, obj: str, objects: Sequence[str], rng: np.random.Generator) -> list[Skill]:
         cells = self.workspace.cells()
         chosen = rng.choice(len(cells), size=min(self.candidate_cells, len(cells)), replace=False)
-        return [Skill(self.name, obj, (cells[i],)) for i in sorted(chosen)]
+        return [self.spec.skill(obj, cells[i]) for i in sorted(chosen)]
 
 
 def place_in_cell(perception: Perception, moved: ObjectGeometry, skill: Skill) -> DropPoint | Failure:

@@ -100,16 +100,14 @@ class RelationTool(Tool):
         return skill.args[0]
 
     def skills(self, obj: str, objects: Sequence[str]) -> list[Skill]:
-        return [
-            Skill(self.name, obj, (relation, target)) for target in objects if target != obj for relation in RELATIONS
-        ]
+        return [self.spec.skill(obj, relation, target) for target in objects if target != obj for relation in RELATIONS]
 
     def sample(self, obj: str, objects: Sequence[str], rng: np.random.Generator) -> Skill | None:
         others = [o for o in objects if o != obj]
         if not others:
             return None
         target = others[int(rng.integers(len(others)))]
-        return Skill(self.name, obj, (RELATIONS[int(rng.integers(len(RELATIONS)))], target))
+        return self.spec.skill(obj, RELATIONS[int(rng.integers(len(RELATIONS)))], target)
 
 
 def place_relation(perception: Perception, moved: ObjectGeometry, skill: Skill) -> DropPoint | Failure:

@@ -88,7 +88,7 @@ class RotateTool(Tool):
         return InPlace()
 
     def skills(self, obj: str, objects: Sequence[str]) -> list[Skill]:
-        return [Skill(self.name, obj, (f"{angle:g}",)) for angle in ANGLES]
+        return [self.spec.skill(obj, f"{angle:g}") for angle in ANGLES]
 
 
 def footprint_heading(geometry: ObjectGeometry) -> tuple[float, float]:

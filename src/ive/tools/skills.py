@@ -210,42 +210,42 @@ class ToolSpec:
             raise ArgumentError(
                 SkillErrorKind.SELF_REFERENCE, f"an object cannot be moved relative to itself: {values[0]!r}"
             )
-        return Skill(self.name, values[0], values[1:])
+        return self.skill(values[0], *values[1:])
 
-
-_SPECS: dict[str, ToolSpec] = {}
-"""Every registered spec by tool name, so a `Skill` can write itself (the last registration of a name wins)."""
+    def skill(self, obj: str, *args: str) -> Skill:
+        """The `Skill` that calls this tool on `obj` with `args` (canonical values), written with this
+        tool's verb and knowing its target: how a tool makes its skills."""
+        if len(args) != self.arity - 1:
+            raise ValueError(f"{self.signature} takes {self.arity - 1} argument(s) after the object, got {args!r}")
+        target = next((v for p, v in zip(self.params[1:], args, strict=True) if isinstance(p, ObjectParam)), None)
+        return Skill(self.name, obj, tuple(args), verb=self.verb, target=target)
 
 
 @dataclass(frozen=True)
 class Skill:
     """One skill the Explorer writes: a registered tool applied to the object it moves.
 
+    Made by its tool's spec (`ToolSpec.skill`, or parsed by `ToolRegistry.parse`), which also gives it
+    the tool's `verb` and the skill's `target`, so a skill writes itself from what it holds: ``str(skill)``
+    is its call as the Explorer writes it (``move(yellow block, Stacked On, red round)``). Two skills are
+    equal when they call the same tool on the same arguments.
+
     Attributes:
         tool: registered tool name (``"relation"``, ``"grid"``, ``"arrange"``, ``"rotate"`` or an added one).
         obj: the object moved (canonical name from the scene's objects).
         args: the remaining arguments, canonical: ``("Stacked On", "red round")``, ``("B8",)``, ``()``.
+        verb: the call's verb (``move``; the tool name when made without a spec).
+        target: the reference object (the first object argument after `obj`), else None.
     """
 
     tool: str
     obj: str
     args: tuple[str, ...] = ()
+    verb: str = field(default="", compare=False, repr=False)
+    target: str | None = field(default=None, compare=False)
 
     def __str__(self) -> str:
-        spec = _SPECS.get(self.tool)
-        verb = spec.verb if spec else self.tool
-        return f"{verb}({', '.join((self.obj, *self.args))})"
-
-    @property
-    def target(self) -> str | None:
-        """The reference object of a relation skill (the first object argument after `obj`), else None."""
-        spec = _SPECS.get(self.tool)
-        if spec is None:
-            return None
-        for param, value in zip(spec.params[1:], self.args, strict=False):
-            if isinstance(param, ObjectParam):
-                return value
-        return None
+        return f"{self.verb or self.tool}({', '.join((self.obj, *self.args))})"
 
     @property
     def objects(self) -> tuple[str, ...]:
@@ -319,7 +319,6 @@ class ToolRegistry:
         if spec.name in self._specs:
             raise ValueError(f"a tool named {spec.name!r} is already registered")
         self._specs[spec.name] = spec
-        _SPECS[spec.name] = spec
 
     @property
     def specs(self) -> tuple[ToolSpec, ...]:
@@ -330,6 +329,10 @@ class ToolRegistry:
             return self._specs[name]
         except KeyError:
             raise KeyError(f"no tool {name!r}; registered: {list(self._specs)}") from None
+
+    def skill(self, tool: str, obj: str, *args: str) -> Skill:
+        """The skill that calls `tool` on `obj` with `args` (`ToolSpec.skill`); KeyError for an unknown tool."""
+        return self.get(tool).skill(obj, *args)
 
     @property
     def verbs(self) -> tuple[str, ...]:
