@@ -80,8 +80,9 @@ def test_an_rl_action_keeps_its_rotation_and_a_failed_plan_has_none():
     assert action_of(rl) == (0.3, 0.1, 0.6, -0.2, 1.5)
     unplanned = step({"pick_point": [0.3, 0.1, 0.03], "place_point": None}, "move(a, Stacked On, b)")
     assert action_of(unplanned) is None
-    turned = step({"pick_point": [0.3, 0.1, 0.0], "place_point": [0.3, 0.1, 0.0]}, "rotate(a, 90)")
-    assert action_of(turned)[4] == pytest.approx(np.pi / 2)
+    command = {"pick_xy": [0.3, 0.1], "place_xy": [0.3, 0.1], "rotation": np.pi / 2}  # as a loop records it
+    turned = step({"pick_point": [0.3, 0.1, 0.0], "place_point": [0.3, 0.1, 0.0], "command": command}, "twist(a)")
+    assert action_of(turned)[4] == pytest.approx(np.pi / 2)  # the robot's command, whatever the tool is called
 
 
 def test_actions_normalise_to_the_unit_box_and_back():

@@ -2,9 +2,9 @@
 
 world, scene and metrics at the bottom (scene imports nothing), models a leaf; perception <- tools
 <- agent; the simulator knows no agent; runs <- rl <- methods <- compare <- report <- cli, with play
-and downstream beside compare. Every import counts, lazy ones inside functions and typing-only ones
-too: a dependency deferred is still a dependency. `ive.testing` may use anything; nothing in the
-package may use it.
+beside compare and downstream above it (it reads comparisons). Every import counts, lazy ones inside
+functions and typing-only ones too: a dependency deferred is still a dependency. `ive.testing` may use
+anything; nothing in the package may use it.
 """
 
 from __future__ import annotations

@@ -326,8 +326,8 @@ class SymbolicExplorer:
     verifier measures what they are worth. Without memory (the ablation), only the current graph
     counts as seen.
 
-    The default lookahead is 1 (replan after every skill from a fresh observation), which explored
-    better and faster than imagining further ahead (BENCHMARKS.md, design measurements).
+    The default lookahead is 1: replan after every skill, from a fresh observation, rather than imagine
+    further ahead (``lookahead``).
     """
 
     name = "symbolic"

@@ -15,9 +15,8 @@ and rendering reproduces the saved frames exactly).
 
 from __future__ import annotations
 
-import math
 import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -142,21 +141,16 @@ def action_of(step: StepRecord) -> tuple[float, float, float, float, float] | No
     pick, place = step.outcome.get("pick_point"), step.outcome.get("place_point")
     if not pick or not place:
         return None
-    rotation = step.outcome.get("rotation")
+    return (float(pick[0]), float(pick[1]), float(place[0]), float(place[1]), _rotation_of(step.outcome))
+
+
+def _rotation_of(outcome: Mapping[str, Any]) -> float:
+    """The turn the robot was commanded (rad): an RL step's own ``rotation``, else the robot's ``command``
+    that every loop and person records (`ive.runs.recorder.robot_record`), else none."""
+    rotation = outcome.get("rotation")
     if rotation is None:
-        rotation = _rotation_of_skill(step.skill)
-    return (float(pick[0]), float(pick[1]), float(place[0]), float(place[1]), float(rotation))
-
-
-def _rotation_of_skill(skill: str) -> float:
-    """The turn a loop skill asked for: ``rotate(obj, DEG)`` turns, every other tool places without turning."""
-    text = skill.strip()
-    if not text.startswith("rotate("):
-        return 0.0
-    try:
-        return math.radians(float(text.rstrip(")").rsplit(",", 1)[1]))
-    except (IndexError, ValueError):
-        return 0.0
+        rotation = (outcome.get("command") or {}).get("rotation")
+    return float(rotation or 0.0)
 
 
 def normalize_actions(actions: np.ndarray, workspace: Workspace = DEFAULT_WORKSPACE) -> np.ndarray:

@@ -6,7 +6,7 @@ same matrices, so `ive.world.CameraView.pixels_to_world` inverts the rendering e
 converted from PyBullet's non-linear OpenGL depth buffer to metric z-depth along the optical axis.
 
 The table is not rasterised: TinyRenderer's cost grows with the pixels a triangle covers, and a
-table filling the image more than doubled the cost of a view (both views: 4.9 -> 11.5 ms).
+table filling the image cost more than every object on it (`benchmarks/bench_sim.py` times the views).
 Instead each camera precomputes a *backdrop* (the table plane's exact depth by ray-plane
 intersection, and its colour, the workspace drawn lighter) and fills it into every pixel where no
 object was drawn. The projection is shifted half a pixel so that TinyRenderer samples pixel
@@ -199,8 +199,8 @@ def _sample_pixel_centres(projection: tuple[float, ...], width: int, height: int
 
     TinyRenderer samples each pixel at an integer corner of its raster (x = col, y = H - 1 - row, y up)
     rather than at the centre, which shifts the image half a pixel (2 mm in the top view) from the
-    textbook camera. Adding 1/W to NDC x and 1/H to NDC y (as a term in z) cancels that: measured,
-    back-projected object pixels then land on the object's surface to within 0.01 mm.
+    textbook camera. Adding 1/W to NDC x and 1/H to NDC y (as a term in z) cancels that, so back-projected
+    object pixels land on the object's surface (`ive.testing.check_robot` checks the round trip).
     """
     m = list(projection)  # column-major: element (row r, column c) is m[4 * c + r]
     m[8] += 1.0 / width

@@ -22,9 +22,8 @@ Speed settings (`PhysicsConfig`) and what they trade (the figures are in BENCHMA
   and 0.03 rad/s (checked every 4 steps), at most 1.5 s of simulated time; then every object is put
   to sleep (Bullet skips sleeping bodies until an active one touches them), so a step costs only what
   the moving objects cost. A body creeping slower than that is frozen where a full simulation would
-  let it creep on (about 1 primitive in 120 leaves something that would still move 5 mm in the
-  next second); one still moving after 1.5 s (a disk rolling on its rim) is reported where it is and
-  moves on during the next primitive.
+  let it creep on (`benchmarks/bench_sim.py` measures how far objects still move); one still moving
+  after 1.5 s (a disk rolling on its rim) is reported where it is and moves on during the next primitive.
 - Reset rebuilds the world with `resetSimulation` (history-free, so a seed always gives the same
   scene bit for bit) from cached mesh files; objects start resting on the table, so no settling.
 - Cameras use the TinyRenderer (CPU, headless) without shadows, and draw the table analytically
@@ -34,7 +33,7 @@ Exact state (`save_state` / `restore_state`, what makes a resumed run equal an u
 state is the layout seed of the last reset and every command since (pick-places, hand placements,
 restored poses), and restoring it re-runs them on a fresh reset. PyBullet's own snapshots do not
 suffice: after `restoreState` (in memory or from a `saveBullet` file) positions and velocities are
-identical, yet the next primitive differs by about 1e-4 m and the one after by decimetres, because the
+identical, yet the next primitive differs slightly and the ones after it diverge entirely, because the
 order of the contact manifolds (which orders the solver's rows) and the bodies' sleep timers are not
 part of a snapshot. Re-running from a reset reproduces them bit for bit; the state carries every
 object's pose and velocity as saved, and `restore_state` checks them.
