@@ -199,3 +199,12 @@ def test_a_missing_extra_is_named_with_the_command_that_installs_it():
 
     with pytest.raises(DownstreamError, match=r"no_such_module.*pip install 'ive\[learn\]'"):
         require("no_such_module")
+
+
+def test_the_export_asks_for_its_light_extra_not_for_torch(monkeypatch):
+    from ive.downstream import config
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None if name == "av" else real(name))
+    with pytest.raises(DownstreamError, match=r"needs av, which is not installed: pip install 'ive\[export\]'"):
+        config.require("pyarrow", "av")

@@ -24,6 +24,11 @@ LEARN_MODULES = ("torch", "diffusers", "pytorch_msssim")
 
 LEARN_INSTALL = "pip install 'ive[learn]' (torch==2.13.0 CPU build, diffusers, pytorch-msssim, pyarrow, av)"
 
+EXPORT_MODULES = ("pyarrow", "av")
+"""What `ive export` needs (the light `export` extra, also part of `learn`)."""
+
+EXPORT_INSTALL = "pip install 'ive[export]' (pyarrow, av)"
+
 
 class DownstreamError(ValueError):
     """Downstream input that cannot be used: a run without executed interactions, runs of different worlds,
@@ -35,7 +40,8 @@ def require(*modules: str) -> None:
     missing = [name for name in (modules or LEARN_MODULES) if importlib.util.find_spec(name) is None]
     if missing:
         verb = "is" if len(missing) == 1 else "are"
-        raise DownstreamError(f"this needs {' and '.join(missing)}, which {verb} not installed: {LEARN_INSTALL}")
+        install = EXPORT_INSTALL if set(missing) <= set(EXPORT_MODULES) else LEARN_INSTALL
+        raise DownstreamError(f"this needs {' and '.join(missing)}, which {verb} not installed: {install}")
 
 
 # --- seeds ---------------------------------------------------------------------------------------------
