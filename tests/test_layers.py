@@ -1,6 +1,7 @@
 """The layer contract: each package of ive imports only the packages below it, read from the source.
 
-world, scene and metrics at the bottom (scene imports nothing), models a leaf; perception <- tools
+registry, world, scene and metrics at the bottom (registry and scene import nothing), models above the
+registry alone; perception <- tools
 <- agent; the simulator knows no agent; runs <- rl <- methods <- compare <- report <- cli, with play
 beside compare and downstream above it (it reads comparisons). Every import counts, lazy ones inside
 functions and typing-only ones too: a dependency deferred is still a dependency. `ive.testing` may use
@@ -16,17 +17,18 @@ from pathlib import Path
 
 SOURCE = Path(__file__).resolve().parent.parent / "src" / "ive"
 
-_BASE = {"ive.world", "ive.scene"}
+_BASE = {"ive.registry", "ive.world", "ive.scene"}
 _AGENT = _BASE | {"ive.metrics", "ive.models", "ive.perception", "ive.tools", "ive.agent"}
 _RUNS = _BASE | {"ive.metrics", "ive.models", "ive.runs"}
 _METHODS = _AGENT | _RUNS | {"ive.sim", "ive.rl", "ive.methods"}
 _ABOVE = _METHODS | {"ive.compare"}
 
 ALLOWED: dict[str, set[str]] = {
+    "ive.registry": set(),
     "ive.scene": set(),
     "ive.world": {"ive.scene"},
     "ive.metrics": {"ive.scene"},
-    "ive.models": set(),
+    "ive.models": {"ive.registry"},
     "ive.perception": _BASE,
     "ive.tools": _BASE | {"ive.perception"},
     "ive.agent": _AGENT,

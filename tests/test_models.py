@@ -532,7 +532,7 @@ def build_echo(spec: BackendSpec, *, prefix: str = "") -> EchoModel:
 @pytest.fixture
 def registry(monkeypatch):
     """The backend registry, restored after the test (registrations are process-wide)."""
-    monkeypatch.setattr(specs, "_BACKENDS", dict(specs._BACKENDS))
+    monkeypatch.setattr(specs, "BACKENDS", specs.BACKENDS.copy())
     return specs
 
 

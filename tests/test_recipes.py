@@ -130,6 +130,24 @@ def test_a_run_with_a_tool_of_ones_own_resumes_with_it_and_says_so_without_it(pl
     assert len(skills) == 20 and any(s.startswith("shift(") for s in skills[6:])
 
 
+def test_ive_list_names_what_each_plugin_registered_and_where_it_came_from(plugins: Path) -> None:
+    listed = ok(run(plugins, "my_shift,my_stacker,my_worlds,my_backends", "list", "--json")).stdout
+    entries = {(e["registry"], e["name"]): e for e in map(json.loads, listed.splitlines())}
+    for registry, name, module in [
+        ("tools", "shift", "my_shift"),
+        ("methods", "stacker", "my_stacker"),
+        ("worlds", "noisy-depth", "my_worlds"),
+        ("models", "plain", "my_backends"),
+    ]:
+        assert entries[registry, name]["origin"] == f"plugin {module} (IVE_PLUGINS)", entries[registry, name]
+    assert (
+        entries["tools", "shift"]["doc"]
+        == "shift(obj_a, DIRECTION): Slides an object 5 cm in a direction, as seen in the images."
+    )
+    assert entries["methods", "stacker"]["doc"] == "always stack"
+    assert entries["methods", "ive"]["origin"] == "built in"
+
+
 # --- a model backend ---------------------------------------------------------------------------
 
 

@@ -810,6 +810,42 @@ def _register_downstream_commands() -> None:
 _register_downstream_commands()
 
 
+@app.command("list")
+def list_command(
+    what: Annotated[
+        str | None, typer.Argument(help="methods, tools, worlds, oracles or models (default: every one).")
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per entry instead of tables.")] = False,
+) -> None:
+    """List what ive knows by name: the methods, tools, worlds, oracles and model backends a command can name,
+    where each came from (built in, or the plugin that registered it) and what it is, in one line.
+
+    Plugins (IVE_PLUGINS, `ive.plugins` entry points) are loaded first, so what they add is listed too."""
+    from rich.table import Table
+
+    from ive.methods.listing import registries
+
+    known = registries()
+    if what is not None and what not in known:
+        _fail(f"ive list takes one of {', '.join(known)}; got {what!r}")
+    chosen = {what: known[what]} if what is not None else known
+    if as_json:
+        for name, registry in chosen.items():
+            for entry in registry.entries():
+                typer.echo(json.dumps({"registry": name, "name": entry.name, "origin": entry.origin, "doc": entry.doc}))
+        return
+    out = Console()
+    for name, registry in chosen.items():
+        table = Table(title=f"{name} ({len(registry)})", title_justify="left", show_edge=False)
+        table.add_column("name", style="bold", no_wrap=True)
+        table.add_column("from", no_wrap=True)
+        table.add_column(registry.kind if name != "models" else "spec")
+        for entry in registry.entries():
+            table.add_row(escape(entry.name), escape(entry.origin), escape(entry.doc))
+        out.print(table)
+        out.print()
+
+
 @app.command()
 def version() -> None:
     """Print the installed version."""

@@ -24,6 +24,8 @@ import logging
 import os
 from importlib.metadata import entry_points
 
+from ive.registry import registering_from
+
 ENTRY_POINT_GROUP = "ive.plugins"
 ENVIRONMENT_VARIABLE = "IVE_PLUGINS"
 
@@ -44,7 +46,8 @@ def load_plugins() -> list[str]:
         if not module or module in _loaded or module in _failed:
             continue
         try:
-            importlib.import_module(module)
+            with registering_from(f"plugin {module} ({source})"):
+                importlib.import_module(module)
         except (Exception, KeyboardInterrupt) as error:  # a broken plugin (one that raises even KeyboardInterrupt
             # as it imports) must say which it is, and leave the rest of ive working
             _failed[module] = (

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from ive.registry import Registry
 from ive.runs.config import AgentConfig, ConfigError, ExploreConfig, WorldConfig
 
 if TYPE_CHECKING:
@@ -121,30 +122,26 @@ class Method:
             raise ConfigError(f"{self.name} needs {' and '.join(missing)}: {self.install or 'install them'}")
 
 
-_METHODS: dict[str, Method] = {}
+METHODS: Registry[Method] = Registry("method", lambda method: method.description)
+"""Every registered method, by name, in registration order (`ive list methods`)."""
 
 
 def register_method(method: Method) -> Method:
     """Make `method` known by its name (to the CLI, `ive compare` and `method_name`); a name registers once."""
-    if method.name in _METHODS:
-        raise ValueError(f"a method named {method.name!r} is registered already")
-    _METHODS[method.name] = method
-    return method
+    return METHODS.register(method.name, method, stacklevel=2)
 
 
 def methods() -> dict[str, Method]:
     """Every registered method, by name, in registration order."""
-    return dict(_METHODS)
+    return dict(METHODS)
 
 
 def get_method(name: str) -> Method:
-    try:
-        return _METHODS[name]
-    except KeyError:
+    if name not in METHODS:
         from .plugins import failure_notes
 
-        known = ", ".join(_METHODS)
-        raise MethodError(f"unknown method {name!r}; expected one of {known}{failure_notes()}") from None
+        raise MethodError(f"{METHODS.unknown(name)}{failure_notes()}")
+    return METHODS[name]
 
 
 def parse_method(text: str) -> AgentConfig:
@@ -220,7 +217,7 @@ def method_name(agent: AgentConfig) -> str:
     spec when every module the names leave free uses it (``ive@gpt-4o``, ``rule@gpt-4o``), else
     ``MODULE=CHOICE`` for each free module off its default (``ive@explorer=gpt-4o``). `parse_method`
     reads it back to the same config."""
-    same_kind = [m for m in _METHODS.values() if type(m.agent) is type(agent)]
+    same_kind = [m for m in METHODS.values() if type(m.agent) is type(agent)]
     if not same_kind:
         raise MethodError(f"no registered method runs an agent of kind {agent.kind!r}")
     matched = [m for m in same_kind if m.overrides and _has(agent, m.overrides)]
@@ -249,7 +246,7 @@ def _modules_label(agent: AgentConfig, fixed: set[str]) -> str:
 
 def method_for(agent: AgentConfig) -> Method:
     """The registered method that runs agents of `agent`'s kind (its session factory and needs)."""
-    for method in _METHODS.values():
+    for method in METHODS.values():
         if type(method.agent) is type(agent):
             return method
     raise MethodError(f"no registered method runs an agent of kind {agent.kind!r}")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ive.registry import Registry
 from ive.runs.config import ConfigError, WorldConfig
 from ive.runs.recorder import episode_seed
 from ive.world import GroundTruth
@@ -28,32 +29,30 @@ class WorldKind:
     description: str = ""
 
 
-_WORLDS: dict[str, WorldKind] = {}
+WORLDS: Registry[WorldKind] = Registry("world kind", lambda kind: kind.description)
+"""Every registered world kind, by name (`ive list worlds`)."""
 
 
 def register_world(kind: WorldKind) -> WorldKind:
     """Make a world kind known by name (`WorldConfig.kind`, `ive explore --world`); a name registers once."""
-    if kind.name in _WORLDS:
-        raise ValueError(f"a world kind named {kind.name!r} is registered already")
-    _WORLDS[kind.name] = kind
-    return kind
+    return WORLDS.register(kind.name, kind, stacklevel=2)
 
 
 def world_kinds() -> dict[str, WorldKind]:
-    return dict(_WORLDS)
+    return dict(WORLDS)
 
 
 def check_world(config: WorldConfig) -> None:
     """ConfigError if no registered world kind can build `config`."""
-    if config.kind not in _WORLDS:
-        raise ConfigError(f"unknown world kind {config.kind!r}; expected one of {', '.join(_WORLDS)}")
-    _WORLDS[config.kind].check(config)
+    if config.kind not in WORLDS:
+        raise ConfigError(WORLDS.unknown(config.kind))
+    WORLDS[config.kind].check(config)
 
 
 def make_world(config: WorldConfig, seed: int) -> GroundTruth:
     """The world `config` describes, for a run seeded `seed` (the caller closes it)."""
     check_world(config)
-    return _WORLDS[config.kind].build(config, seed)
+    return WORLDS[config.kind].build(config, seed)
 
 
 # --- ive's tabletop --------------------------------------------------------------------------------------

@@ -44,6 +44,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from ive.registry import Registry
+
 from .base import ChatModel, ModelError
 
 DEFAULT_OPENAI_MODEL = "gpt-4o"
@@ -71,7 +73,7 @@ class BackendSpec:
     projector: str | None = None
 
     def __str__(self) -> str:
-        backend = _BACKENDS.get(self.kind)
+        backend = BACKENDS.get(self.kind)
         if backend is not None and backend.takes == "path":
             return f"{self.kind}:{self.model}" + (f"{_PROJECTOR}{self.projector}" if self.projector else "")
         if self.base_url is None or (backend is not None and self.base_url == backend.default_url):
@@ -142,7 +144,8 @@ class Backend:
         return f"'{self.form}'" + (f" ({self.help})" if self.help else "")
 
 
-_BACKENDS: dict[str, Backend] = {}
+BACKENDS: Registry[Backend] = Registry("model backend", lambda backend: backend.describe())
+"""Every registered kind of model backend, by spec prefix (`ive list models`)."""
 
 
 def register_backend(backend: Backend) -> Backend:
@@ -153,24 +156,23 @@ def register_backend(backend: Backend) -> Backend:
     """
     if not isinstance(backend, Backend):
         raise TypeError(f"register_backend takes a Backend, got {type(backend).__name__}")
-    if backend.kind in _BACKENDS:
+    if backend.kind in BACKENDS:
         raise ValueError(
-            f"model backend {backend.kind!r} is registered already (as {_BACKENDS[backend.kind].build!r}); "
-            "choose another kind"
+            f"model backend {backend.kind!r} is registered already (as {BACKENDS[backend.kind].build!r}, "
+            f"{BACKENDS.origin(backend.kind)}); choose another kind"
         )
-    _BACKENDS[backend.kind] = backend
-    return backend
+    return BACKENDS.register(backend.kind, backend, stacklevel=2)
 
 
 def backends() -> Mapping[str, Backend]:
     """Every registered kind of backend, by kind, in the order they were registered (a copy)."""
-    return dict(_BACKENDS)
+    return dict(BACKENDS)
 
 
 def spec_help() -> str:
     """The accepted spec forms, one entry per registered kind: the tail of every `ModelSpecError`."""
     bare = {_BARE_NAME_KIND: f"'{DEFAULT_OPENAI_MODEL}' or ", _BARE_GGUF_KIND: "'PATH.gguf' or "}
-    entries = (bare.get(kind, "") + backend.describe() for kind, backend in _BACKENDS.items())
+    entries = (bare.get(kind, "") + backend.describe() for kind, backend in BACKENDS.items())
     return "expected one of: " + "; ".join(entries)
 
 
@@ -197,7 +199,7 @@ def parse_spec(spec: str) -> BackendSpec:
     if not text:
         raise ModelSpecError(f"empty model spec; {spec_help()}")
     kind, sep, rest = text.partition(":")
-    backend = _BACKENDS.get(kind) if sep else None
+    backend = BACKENDS.get(kind) if sep else None
     if backend is None:
         return _parse_bare(text, spec)
     if backend.takes == "path":
@@ -208,7 +210,7 @@ def parse_spec(spec: str) -> BackendSpec:
 def _parse_bare(text: str, spec: str) -> BackendSpec:
     """A spec with no registered kind: a GGUF path, an OpenAI model name, or a mistake."""
     if text.lower().endswith(".gguf") or _PROJECTOR in text:
-        return _parse_path(_BACKENDS[_BARE_GGUF_KIND], text, spec)
+        return _parse_path(BACKENDS[_BARE_GGUF_KIND], text, spec)
     kind, sep, _ = text.partition(":")
     if sep and kind not in ("http", "https") and "/" not in kind:
         raise ModelSpecError(f"unknown model backend {kind!r} in spec {spec!r}; {spec_help()}")
@@ -265,7 +267,7 @@ def from_spec(spec: str | BackendSpec, **options: Any) -> ChatModel:
         ModelError: the backend cannot be set up (no key, no recording, llama-cpp-python missing).
     """
     parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    backend = _BACKENDS.get(parsed.kind)
+    backend = BACKENDS.get(parsed.kind)
     if backend is None:
         raise ModelSpecError(f"unknown model backend {parsed.kind!r} in spec {str(parsed)!r}; {spec_help()}")
     if not _takes_any_keyword(backend.build):
@@ -278,7 +280,7 @@ def build_openai_compatible(spec: BackendSpec, **options: Any) -> ChatModel:
     from .openai_compat import OpenAIChatModel
 
     _check_options(OpenAIChatModel, options, spec, fixed=("model", "base_url"))
-    backend = _BACKENDS.get(spec.kind)
+    backend = BACKENDS.get(spec.kind)
     options.setdefault("grammar", backend.grammar if backend is not None else None)
     return OpenAIChatModel(spec.model, base_url=spec.base_url, **options)
 
@@ -313,7 +315,7 @@ def check_spec(spec: str | BackendSpec) -> BackendSpec:
         ModelError: the backend could not be set up; the message says what is missing.
     """
     parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    backend = _BACKENDS.get(parsed.kind)
+    backend = BACKENDS.get(parsed.kind)
     if backend is None:
         raise ModelSpecError(f"unknown model backend {parsed.kind!r} in spec {str(parsed)!r}; {spec_help()}")
     if backend.check is not None:
@@ -328,7 +330,7 @@ def connection_options(
     them (the OpenAI-compatible servers: ``timeout``, ``max_retries``); empty for one that does not (llama.cpp
     in process, a replay) and for the values left None."""
     parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    backend = _BACKENDS.get(parsed.kind)
+    backend = BACKENDS.get(parsed.kind)
     if backend is None:
         return {}
     wanted = {"timeout": timeout, "max_retries": retries}
@@ -349,7 +351,7 @@ def has_price(spec: str | BackendSpec) -> bool:
     from .accounting import price_of
 
     parsed = parse_spec(spec) if isinstance(spec, str) else spec
-    backend = _BACKENDS.get(parsed.kind)
+    backend = BACKENDS.get(parsed.kind)
     return backend is not None and backend.takes == "server" and price_of(parsed.model) is not None
 
 

@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
+from ive.registry import Registry
+
 MAX_STEPS = 1_000_000
 """The largest interaction budget a run accepts (about a month of the offline agent on one core)."""
 
@@ -79,7 +81,8 @@ class WorldConfig:
 
 # --- the agent ------------------------------------------------------------------------------------------
 
-_AGENT_CONFIGS: dict[str, type[AgentConfig]] = {}
+AGENT_CONFIGS: Registry[type[AgentConfig]] = Registry("agent config kind")
+"""Every registered agent config type, by the kind its config.json records."""
 
 
 @dataclass(frozen=True)
@@ -134,15 +137,16 @@ def register_agent_config(config_type: A) -> A:
     kind = getattr(config_type, "kind", "")
     if not kind:
         raise ValueError(f"{config_type.__name__} sets no `kind`: the name its config.json records")
-    if kind in _AGENT_CONFIGS and _AGENT_CONFIGS[kind] is not config_type:
-        raise ValueError(f"an agent config of kind {kind!r} is registered already ({_AGENT_CONFIGS[kind].__name__})")
-    _AGENT_CONFIGS[kind] = config_type
-    return config_type
+    if kind in AGENT_CONFIGS:
+        if AGENT_CONFIGS[kind] is not config_type:
+            raise ValueError(f"an agent config of kind {kind!r} is registered already ({AGENT_CONFIGS[kind].__name__})")
+        return config_type
+    return AGENT_CONFIGS.register(kind, config_type, stacklevel=2)
 
 
 def agent_config_types() -> dict[str, type[AgentConfig]]:
     """Every registered agent config type, by kind."""
-    return dict(_AGENT_CONFIGS)
+    return dict(AGENT_CONFIGS)
 
 
 def agent_config_from_dict(record: Any) -> AgentConfig:
@@ -150,9 +154,9 @@ def agent_config_from_dict(record: Any) -> AgentConfig:
     if not isinstance(record, dict):
         raise ConfigError(f"the agent config must be a JSON object, got {type(record).__name__}")
     kind = record.get("type")
-    config_type = _AGENT_CONFIGS.get(kind) if isinstance(kind, str) else None
+    config_type = AGENT_CONFIGS.get(kind) if isinstance(kind, str) else None
     if config_type is None:
-        known = ", ".join(sorted(_AGENT_CONFIGS)) or "none yet (import ive.methods to register ive's own)"
+        known = ", ".join(sorted(AGENT_CONFIGS)) or "none yet (import ive.methods to register ive's own)"
         raise ConfigError(f"unknown agent type {kind!r}; registered: {known}")
     fields_ = config_type.upgrade({k: v for k, v in record.items() if k != "type"})
     return _build(config_type, fields_, f"agent {kind!r}")

@@ -42,6 +42,7 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
+from ive.registry import Registry
 from ive.scene.graph import BEHIND, IN_FRONT_OF, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.scene.graph import TO_THE_LEFT_OF as LEFT_OF
 from ive.scene.graph import TO_THE_RIGHT_OF as RIGHT_OF
@@ -87,6 +88,17 @@ class Oracle:
             raise ValueError(f"oracle {self.name!r}: distance classes need directions up to the last class")
 
     @property
+    def description(self) -> str:
+        """What it relates besides Stacked On, in one line: ``Near under 2 cm``."""
+        if self.near_gap is not None:
+            return f"Stacked On; Near under {self.near_gap * 100:g} cm"
+        assert self.direction_gap is not None
+        direction = f"Stacked On; the direction under {self.direction_gap * 100:g} cm"
+        if not self.distance_classes:
+            return direction
+        return f"{direction}, with its distance class ({', '.join(f'{c * 100:g}' for c in self.distance_classes)} cm)"
+
+    @property
     def vocabulary(self) -> RelationVocabulary:
         """The relation names this oracle's graphs use."""
         if self.near_gap is not None:
@@ -127,18 +139,24 @@ DIRECTION_RELATIONS = RelationVocabulary(
 FINE_RELATIONS = DIRECTION_RELATIONS
 """The vocabulary of the direction oracles (an older name)."""
 
-ORACLES: dict[str, Oracle] = {
-    oracle.name: oracle
-    for oracle in (
-        Oracle("coarse", near_gap=0.02),
-        Oracle("near4", near_gap=0.04),
-        Oracle("near8", near_gap=0.08),
-        Oracle("direction", direction_gap=0.04),
-        Oracle("fine", direction_gap=0.16, distance_classes=(0.04, 0.08, 0.16)),
-        Oracle("direction8", direction_gap=0.08),
-    )
-}
-"""The named oracles (see the module docstring); ``coarse`` is the default."""
+ORACLES: Registry[Oracle] = Registry("oracle", lambda oracle: oracle.description)
+"""The named oracles (see the module docstring); ``coarse`` is the default (`ive list oracles`)."""
+
+
+def register_oracle(oracle: Oracle) -> Oracle:
+    """Make `oracle` known by its name (`--oracle`, and every comparison's table of oracles); once per name."""
+    return ORACLES.register(oracle.name, oracle, stacklevel=2)
+
+
+for _oracle in (
+    Oracle("coarse", near_gap=0.02),
+    Oracle("near4", near_gap=0.04),
+    Oracle("near8", near_gap=0.08),
+    Oracle("direction", direction_gap=0.04),
+    Oracle("fine", direction_gap=0.16, distance_classes=(0.04, 0.08, 0.16)),
+    Oracle("direction8", direction_gap=0.08),
+):
+    ORACLES.register(_oracle.name, _oracle)
 
 DEFAULT_ORACLE = "coarse"
 

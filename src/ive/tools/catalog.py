@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 
+from ive.registry import Registry
 from ive.tools.arrange import ArrangeTool
 from ive.tools.grid import GridTool
 from ive.tools.relation import RelationTool
@@ -19,12 +20,20 @@ from ive.world import DEFAULT_WORKSPACE, Workspace
 ToolFactory = Callable[[Workspace], Tool]
 """Builds a tool over a workspace (the grid tool needs its cells; most tools ignore it)."""
 
-_FACTORIES: dict[str, ToolFactory] = {
-    "relation": lambda workspace: RelationTool(),
-    "grid": lambda workspace: GridTool(workspace),
-    "arrange": lambda workspace: ArrangeTool(),
-    "rotate": lambda workspace: RotateTool(),
-}
+
+def _describe(factory: ToolFactory) -> str:
+    """A tool's line for `ive list tools`: its call form and what it does, from the tool built by default."""
+    spec = factory(DEFAULT_WORKSPACE).spec
+    return f"{spec.signature}: {spec.description[0]}" if spec.description else spec.signature
+
+
+TOOLS: Registry[ToolFactory] = Registry("tool", _describe)
+"""Every tool a config or `--tools` can name, by name, with its factory (`ive list tools`)."""
+
+TOOLS.register("relation", lambda workspace: RelationTool())
+TOOLS.register("grid", lambda workspace: GridTool(workspace))
+TOOLS.register("arrange", lambda workspace: ArrangeTool())
+TOOLS.register("rotate", lambda workspace: RotateTool())
 
 PAPER_TOOLS = ("relation", "grid", "arrange")
 """The paper's Action Types: relation-based placement, region-based placement and the arranger."""
@@ -32,23 +41,21 @@ PAPER_TOOLS = ("relation", "grid", "arrange")
 
 def register_tool(name: str, factory: ToolFactory) -> None:
     """Make a tool known by `name` (for configs and `--tools`); a name registers once."""
-    if name in _FACTORIES:
-        raise ValueError(f"a tool named {name!r} is already known")
-    _FACTORIES[name] = factory
+    TOOLS.register(name, factory, stacklevel=2)
 
 
 def known_tools() -> tuple[str, ...]:
-    return tuple(_FACTORIES)
+    return tuple(TOOLS)
 
 
 def tool_box(names: Iterable[str] = PAPER_TOOLS, workspace: Workspace = DEFAULT_WORKSPACE) -> ToolBox:
     """The tools `names` (in that order) over `workspace`; ValueError naming the known tools otherwise."""
     tools = []
     for name in names:
-        if name not in _FACTORIES:
-            raise ValueError(f"unknown tool {name!r}; known tools: {', '.join(_FACTORIES)}")
+        if name not in TOOLS:
+            raise ValueError(f"unknown tool {name!r}; known tools: {', '.join(TOOLS)}")
         try:
-            tool = _FACTORIES[name](workspace)
+            tool = TOOLS[name](workspace)
         except Exception as error:  # a plugin's factory: name it, never a traceback
             raise ValueError(f"the tool {name!r} could not be built: {type(error).__name__}: {error}") from None
         if tool.name != name:

@@ -1,0 +1,17 @@
+"""What `ive list` prints: every registry ive reads names from, by the word the command takes for it."""
+
+from __future__ import annotations
+
+from ive.models.specs import BACKENDS
+from ive.registry import Registry
+from ive.sim.oracle import ORACLES
+from ive.tools.catalog import TOOLS
+
+from .registry import METHODS
+from .worlds import WORLDS
+
+
+def registries() -> dict[str, Registry]:
+    """The registries by what `ive list` calls them: methods, tools, worlds, oracles and models (the kinds of
+    model backend), each with what the built-ins and the plugins loaded so far registered."""
+    return {"methods": METHODS, "tools": TOOLS, "worlds": WORLDS, "oracles": ORACLES, "models": BACKENDS}
