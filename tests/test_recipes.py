@@ -148,6 +148,17 @@ def test_ive_list_names_what_each_plugin_registered_and_where_it_came_from(plugi
     assert entries["methods", "ive"]["origin"] == "built in"
 
 
+def test_the_recipes_tool_and_explorer_pass_their_checkers(plugins: Path) -> None:
+    check = (
+        "from my_shift import Shift\nfrom my_stacker import Stacker\nfrom ive.sim import TabletopEnv\n"
+        "from ive.testing import PAINTED_OBJECTS, check_explorer, check_tool\nfrom ive.tools import DEFAULT_TOOLS\n"
+        "with TabletopEnv('vima5', seed=0) as env:\n    check_tool(Shift(), env)\n"
+        "plan = check_explorer(Stacker(PAINTED_OBJECTS, DEFAULT_TOOLS, 0), tools=DEFAULT_TOOLS, max_skills=1)\n"
+        "print('checked', plan.skills[0])\n"
+    )
+    assert "checked move(" in ok(run(plugins, None, code=check)).stdout
+
+
 # --- a model backend ---------------------------------------------------------------------------
 
 
