@@ -388,3 +388,32 @@ def test_a_method_of_ones_own_explores_resumes_and_is_compared(plugins: Path, tm
     )
     table = (comparison / "table.md").read_text()
     assert re.search(r"^\|\s*stacker\s*\|", table, flags=re.MULTILINE), table
+
+
+def test_a_methods_own_typed_knob_is_a_flag_of_explore_and_compare(plugins: Path, tmp_path: Path) -> None:
+    helped = " ".join(re.sub("[│╭╮╰╯─]", " ", ok(run(plugins, "my_stacker", "explore", "--help")).stdout).split())
+    assert "--max-height INTEGER the most objects a stack it builds may hold, 1 (it builds none) to 5." in helped
+    flat = tmp_path / "flat"
+    ok(run(plugins, "my_stacker", "explore", "--agent", "stacker", "--max-height", "1", "--steps", "6",
+           "--no-frames", "--out", str(flat)))  # fmt: skip
+    assert json.loads((flat / "config.json").read_text())["agent"]["max_height"] == 1
+    assert not [s for s in skills_of(flat) if ", Stacked On, " in s]  # a stack of one: it builds none
+    for refused, says in [
+        (("--agent", "ive", "--max-height", "2"), "--max-height does not apply to the method 'ive'"),
+        (("--agent", "stacker", "--max-height", "9"), "max_height must be 1 to 5, got 9"),
+        (("--agent", "stacker", "--max-height", "two"), "--max-height takes a whole number, got 'two'"),
+        (("--agent", "stacker", "--explorer", "rule"), "--explorer does not apply to the method 'stacker'"),
+    ]:
+        result = run(plugins, "my_stacker", "explore", *refused, "--steps", "2", "--out", str(tmp_path / "no"))
+        assert result.returncode == 2 and says in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr and not (tmp_path / "no").exists()
+    comparison = tmp_path / "comparison"
+    ok(run(plugins, "my_stacker", "compare", "--methods", "random,stacker", "--seeds", "1", "--steps", "4",
+           "--max-height", "2", "--workers", "0", "--empowerment-states", "0", "--no-oracles", "--no-report",
+           "--out", str(comparison)))  # fmt: skip
+    stacker = json.loads((comparison / "stacker" / "seed0" / "config.json").read_text())["agent"]
+    random = json.loads((comparison / "random" / "seed0" / "config.json").read_text())["agent"]
+    assert stacker["max_height"] == 2 and "max_height" not in random
+    none = run(plugins, "my_stacker", "compare", "--methods", "random,ive", "--seeds", "1", "--steps", "2",
+               "--max-height", "2", "--out", str(tmp_path / "none"))  # fmt: skip
+    assert none.returncode == 2 and "--max-height applies to none of the methods random, ive" in none.stderr

@@ -59,7 +59,6 @@ def _whole(name: str, text: str, low: int = 1, high: int = 1_000_000) -> int:
     return int(value)
 
 
-@app.command()
 def explore(
     out: Annotated[str | None, typer.Option(help="Run directory (default: runs/<date>-<method>).")] = None,
     steps: Annotated[
@@ -187,6 +186,7 @@ def explore(
             "ignored), except --max-cost and --max-calls, which set new limits."
         ),
     ] = None,
+    knobs: dict[str, str] | None = None,
 ) -> None:
     """Explore a tabletop scene and record the run: store, frames, metrics.json and plots.
 
@@ -196,7 +196,7 @@ def explore(
     with exit code 1. A run that reaches --max-calls or --max-cost stops after that interaction with
     exit code 0, saying so; continue it with --resume DIR and a higher limit.
     """
-    from ive.methods import DiskFullError, RunError, check_config, config_for, method_name, parse_method
+    from ive.methods import DiskFullError, RunError, check_config, config_for, method_name
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
     from ive.methods.loop import MAX_CALLS_LIMIT, unenforced_limits
@@ -210,9 +210,11 @@ def explore(
         limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, MAX_CALLS_LIMIT)}
         limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
         if resume is not None:
+            if knobs:
+                raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(_flags(knobs))}")
             config = resumed_config(resume, limits)
         else:
-            knobs = {
+            chosen = {
                 "model": model,
                 "describer": describer,
                 "explorer": explorer,
@@ -231,13 +233,10 @@ def explore(
                 "max_failed_cycles": max_failed_cycles,
                 **limits,
                 **_model_views(scene_as_text, image_size),
+                **_read_knobs(knobs or {}),
             }
-            knobs = {k: v for k, v in knobs.items() if v is not None}
-            method = parse_method(agent)
-            for knob in knobs:
-                if not hasattr(method, knob):
-                    flag = _KNOB_FLAGS.get(knob, "--" + knob.replace("_", "-"))
-                    raise ConfigError(f"{flag} does not apply to the method {agent!r}")
+            chosen = {k: v for k, v in chosen.items() if v is not None or k in (knobs or {})}
+            _check_knobs_apply(agent, chosen)
             config = config_for(
                 agent,
                 kind=world,
@@ -248,7 +247,7 @@ def explore(
                 steps=_whole("steps", steps),
                 episode_length=_whole("episode-length", episode_length),
                 save_frames=frames,
-                **knobs,
+                **chosen,
             )
             if out is not None:
                 target = check_out(out)
@@ -291,6 +290,107 @@ _KNOB_FLAGS = {
     "model_retries": "--retries",
     "model": "--model",
 }
+"""The agent fields whose hand-written flag is not the field's name."""
+
+KNOB_PREFIX = "knob__"
+"""What the parameters of the generated knob options are called (``knob__min_height`` for ``--min-height``)."""
+
+
+def _flags(knobs) -> list[str]:
+    return [_KNOB_FLAGS.get(name, "--" + name.replace("_", "-")) for name in knobs]
+
+
+def _read_knobs(given: dict[str, str]) -> dict:
+    """The generated knob options as given (their text), read into their fields' values."""
+    from ive.methods.knobs import agent_knobs, read_knob
+
+    known = {knob.field: knob for knob in agent_knobs()}
+    return {name: read_knob(known[name], text) for name, text in given.items()}
+
+
+def _check_knobs_apply(method: str, knobs: dict) -> None:
+    """ConfigError for a knob the method does not take (`ive.methods.knobs.check_knobs`), named by its flag."""
+    from ive.methods.knobs import check_knobs
+
+    check_knobs(method, knobs, lambda field: _KNOB_FLAGS.get(field, "--" + field.replace("_", "-")))
+
+
+def _with_knobs(command, panels: dict[str, str], skip: tuple[str, ...]):
+    """`command` as Typer sees it: its own options, each in its help panel (`panels`: parameter -> panel,
+    default "Method"), and one option per knob of every registered agent config (`ive.methods.knobs`) that it
+    does not offer already (`skip`: the fields its own options set), handed to it as ``knobs``: the text given
+    per field. A plugin method's fields so become flags, with their docstrings as help, in the panel "Method
+    knobs"."""
+    import functools
+    import inspect
+    import typing
+    from copy import copy
+
+    from ive.methods.knobs import agent_knobs
+
+    hints = typing.get_type_hints(command, include_extras=True)
+    own = []
+    for param in inspect.signature(command).parameters.values():
+        if param.name == "knobs":
+            continue
+        hint = hints[param.name]
+        base, *extras = typing.get_args(hint)
+        extras = [copy(extra) for extra in extras]
+        for extra in extras:
+            extra.rich_help_panel = panels.get(param.name, "Method")
+        own.append(param.replace(annotation=Annotated[(base, *extras)]))
+    taken = {name for p in own for extra in typing.get_args(p.annotation)[1:] for name in (extra.param_decls or ())}
+    taken |= {"--" + p.name.replace("_", "-") for p in own}
+    generated = []
+    for knob in agent_knobs(skip=skip):
+        if knob.flag in taken:
+            continue
+        kinds = ", ".join(kind for kind, _ in knob.configs)
+        help_text = f"{knob.help or knob.field} (default {knob.default_text()}; {kinds} agents)"
+        if knob.kind == "bool":
+            flag = f"{knob.flag}/--no-{knob.flag[2:]}"
+            option = typer.Option(flag, help=help_text, rich_help_panel="Method knobs", show_default=False)
+            annotation = Annotated[bool | None, option]
+        else:
+            metavar = {"int": "INTEGER", "float": "NUMBER", "ints": "N,N,..", "strs": "A,B,.."}.get(knob.kind, "TEXT")
+            option = typer.Option(
+                knob.flag, help=help_text, rich_help_panel="Method knobs", metavar=metavar, show_default=False
+            )
+            annotation = Annotated[str | None, option]
+        generated.append(
+            inspect.Parameter(
+                KNOB_PREFIX + knob.field, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=annotation
+            )
+        )
+
+    @functools.wraps(command)
+    def wrapper(**options):
+        given = {name: options.pop(name) for name in list(options) if name.startswith(KNOB_PREFIX)}
+        knobs = {name.removeprefix(KNOB_PREFIX): str(v) for name, v in given.items() if v is not None}
+        return command(**options, knobs=knobs)
+
+    wrapper.__signature__ = inspect.Signature([*own, *generated])  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {}
+    return wrapper
+
+
+_EXPLORE_PANELS = {
+    **dict.fromkeys(
+        ("out", "steps", "preset", "n_objects", "seed", "world", "episode_length", "oracle", "frames", "resume"), "Run"
+    ),
+    **dict.fromkeys(
+        ("model", "describer", "explorer", "verifier", "timeout", "retries", "scene_as_text", "image_size"), "Model"
+    ),
+    **dict.fromkeys(("max_failed_cycles", "max_calls", "max_cost"), "Limits"),
+}
+_EXPLORE_FIELDS = (
+    "model", "describer", "explorer", "verifier", "tools", "use_memory", "use_verifier", "max_skills", "lookahead",
+    "history", "tau", "max_replans", "pretrain_steps", "model_timeout", "model_retries", "max_failed_cycles",
+    "max_calls", "max_cost", "scene_as_text", "image_size",
+)  # fmt: skip
+"""The agent fields `ive explore`'s own options set."""
+
+app.command("explore")(_with_knobs(explore, _EXPLORE_PANELS, _EXPLORE_FIELDS))
 
 
 def _failure_counts(target: Path | None) -> dict | None:
@@ -320,7 +420,7 @@ def _failures_line(m) -> str:
 
 
 def _banner(config, target: Path, resuming: bool) -> None:
-    from ive.methods import LoopAgent, method_name
+    from ive.methods import LoopAgent, method_for, method_name
 
     verb = "resuming" if resuming else "exploring"
     agent = config.agent
@@ -337,14 +437,16 @@ def _banner(config, target: Path, resuming: bool) -> None:
             )
         stops = [f"{agent.max_calls:,} model calls" if agent.max_calls else "", _usd(agent.max_cost)]
         limits = f"; stops at {' or '.join(x for x in stops if x)}" if any(stops) else ""
-    elif isinstance(agent, LoopAgent):
+    elif type(agent) is LoopAgent and agent.explorer == "symbolic":
         brain = "[yellow]offline symbolic reasoner (no VLM)[/]"
+    elif type(agent) is LoopAgent:
+        brain = f"offline {agent.explorer} explorer (no VLM)"
     elif not config.offline:
         brain = f"model [cyan]{escape(str(agent.model_label))}[/]"
     elif agent.kind == "rl":
         brain = "SAC with an intrinsic reward (no VLM)"
-    else:
-        brain = f"{agent.kind} agent (no VLM)"
+    else:  # a plugin's method (a loop of its own, or no loop at all): what its registration says it is
+        brain = f"{escape(method_for(agent).description or agent.kind)} (offline, no VLM)"
     views = f"; {agent.model_views_label}" if getattr(agent, "model_views_label", "") else ""
     console.print(
         f"ive: {verb} [bold]{escape(method_name(agent))}[/] on {config.world.scene}, {config.steps} interactions, "
@@ -447,7 +549,6 @@ def _print_result(result, config=None) -> None:
         )
 
 
-@app.command()
 def compare(
     out: Annotated[
         Path, typer.Option(help="Comparison directory; each run goes to OUT/<method>/seed<k>/. Rerun to resume.")
@@ -528,6 +629,7 @@ def compare(
     downstream_tiny: Annotated[
         bool, typer.Option("--downstream-tiny", help="With --downstream: the CI sizes (about a minute per run).")
     ] = False,
+    knobs: dict[str, str] | None = None,
 ) -> None:
     """Run several methods over several seeds, then write a table (Markdown, CSV) and the paper's figures.
 
@@ -567,7 +669,13 @@ def compare(
                 save_frames=frames,
                 episode_length=episode_length,
                 on_progress=update,
-                options={"n_objects": n_objects, "oracle": oracle, **limits, **_model_views(scene_as_text, image_size)},
+                options={
+                    "n_objects": n_objects,
+                    "oracle": oracle,
+                    **limits,
+                    **_model_views(scene_as_text, image_size),
+                    **_read_knobs(knobs or {}),
+                },
                 rl_pretrain_steps=pretrain_steps,
                 oracles=oracles,
                 empowerment_states=empowerment_states,
@@ -595,6 +703,30 @@ def compare(
             console.print(f"[bold red]failed:[/] {job.method} seed {job.seed}: {first_line}", highlight=False)
         console.print(f"rerun to retry; details in {out / 'comparison.json'}")
         raise typer.Exit(code=1)
+
+
+def _identity_fields() -> tuple[str, ...]:
+    """The agent fields that tell methods apart (their overrides, the modules' backends): a comparison names
+    them in its methods (``rule``, ``no-memory``, ``ive@gpt-4o``), not as options."""
+    from ive.methods import methods
+    from ive.runs.config import agent_config_types
+
+    fixed = {key for method in methods().values() for key in method.overrides}
+    modules = {key for config in agent_config_types().values() for key in config.module_fields}
+    return tuple(sorted(fixed | modules))
+
+
+_COMPARE_PANELS = {
+    **dict.fromkeys(("out", "methods", "seeds", "runs"), "What to compare"),
+    **dict.fromkeys(("steps", "preset", "episode_length", "n_objects", "oracle", "frames"), "Each run"),
+    **dict.fromkeys(("workers", "ray", "ray_address"), "Where it runs"),
+    **dict.fromkeys(("max_calls", "max_cost", "scene_as_text", "image_size"), "Methods with a model"),
+    **dict.fromkeys(("report", "oracles", "empowerment_states", "downstream", "downstream_tiny"), "Afterwards"),
+}
+_COMPARE_FIELDS = ("pretrain_steps", "max_calls", "max_cost", "scene_as_text", "image_size")
+"""The agent fields `ive compare`'s own options set."""
+
+app.command("compare")(_with_knobs(compare, _COMPARE_PANELS, _COMPARE_FIELDS + _identity_fields()))
 
 
 def _compare_downstream(out: Path, tiny: bool) -> None:
@@ -852,6 +984,31 @@ def version() -> None:
     from ive import __version__
 
     typer.echo(__version__)
+
+
+def _prose(doc: str) -> str:
+    """A command's docstring as help text: each paragraph of prose on one line, so the terminal wraps it at its
+    width (a paragraph holding a list or indented lines, an example, keeps its lines)."""
+    import inspect
+
+    paragraphs = inspect.cleandoc(doc).split("\n\n")
+    kept = ("-", "*", " ", "$", "ive ")
+    return "\n\n".join(
+        p if any(line.startswith(kept) for line in p.splitlines()[1:]) else " ".join(p.split()) for p in paragraphs
+    )
+
+
+def _unwrap_help(typer_app: typer.Typer) -> None:
+    for info in typer_app.registered_commands:
+        doc = info.help or (info.callback.__doc__ if info.callback else None)
+        if doc:
+            info.help = _prose(doc)
+    for group in typer_app.registered_groups:
+        if group.typer_instance is not None:
+            _unwrap_help(group.typer_instance)
+
+
+_unwrap_help(app)
 
 
 if __name__ == "__main__":

@@ -17,14 +17,15 @@ import tempfile
 import time
 import traceback
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from ive.methods import check_config, config_for, explore, get_method, parse_method, resume
 from ive.methods.evaluate import evaluate
 from ive.methods.human import HUMAN_MODES
-from ive.runs.config import AgentConfig, ConfigError, ExploreConfig
+from ive.methods.knobs import check_knobs, ignored_fields
+from ive.runs.config import AgentConfig, ConfigError, ExploreConfig, WorldConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
 from ive.runs.store import RunStore, RunStoreError
 from ive.runs.summary import read_metrics
@@ -402,8 +403,9 @@ def partial_archive(out: Path) -> bytes | None:
 # --- planning ------------------------------------------------------------------------------------
 
 
-_AGENT_OPTIONS = ("tau", "max_skills", "history", "lookahead", "max_replans", "tools")
-"""Shared options that only some agents have (the loop's); the others run without them."""
+_WORLD_OPTIONS = tuple(f.name for f in fields(WorldConfig))
+"""Shared options of every run's world; every other shared option is an agent knob, given to the methods whose
+agent has it (`ive.methods.knobs.check_knobs`); one that none of them has is refused."""
 LIMIT_OPTIONS = ("max_calls", "max_cost")
 """Shared limits of each run's model calls (`ive.methods.LoopAgent`): given to the methods whose agent calls a
 model, per run (not for the comparison as a whole); a run that reaches one stops, and a later call of `compare`
@@ -458,10 +460,18 @@ def plan_jobs(
             else f"{', '.join(names)} need modules that are not installed: {install}"
         )
     shared = dict(options or {})
+    for key in shared:
+        if key not in _WORLD_OPTIONS and key not in MODEL_OPTIONS and not any(hasattr(a, key) for a in agents.values()):
+            raise CompareError(f"--{key.replace('_', '-')} applies to none of the methods {', '.join(methods)}")
     jobs = []
     for method in methods:
         agent = agents[method]
-        knobs = {k: v for k, v in shared.items() if k not in _AGENT_OPTIONS or hasattr(agent, k)}
+        ignored = ignored_fields(method)
+        knobs = {k: v for k, v in shared.items() if k in _WORLD_OPTIONS or (hasattr(agent, k) and k not in ignored)}
+        try:
+            check_knobs(method, {k: v for k, v in knobs.items() if k not in _WORLD_OPTIONS}, lacking_ok=True)
+        except ConfigError as error:
+            raise CompareError(str(error)) from None
         knobs = {k: v for k, v in knobs.items() if k not in MODEL_OPTIONS or (v is not None and agent.models)}
         if rl_pretrain_steps and hasattr(agents[method], "pretrain_steps"):
             knobs["pretrain_steps"] = rl_pretrain_steps

@@ -91,6 +91,9 @@ class Method:
             selector, whose explorer ignores memory and verifier, does not).
         unattended: whether a run can go without anyone there (False for a person's session, which
             `ive compare` takes as finished run directories instead of scheduling).
+        ignores: fields of its agent config that its session does not read (``explorer`` for a loop with an
+            explorer of its own): the CLI and `config_for` refuse them, naming the method, rather than record
+            a setting that did nothing.
     """
 
     name: str
@@ -101,6 +104,7 @@ class Method:
     install: str = ""
     combines: bool = True
     unattended: bool = True
+    ignores: tuple[str, ...] = ()
     overrides: Mapping[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -276,4 +280,27 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     agent = parse_method(method)
     if options:
         agent = agent.replace(**options)
+        check_reads_back(method, agent, options)
     return ExploreConfig(agent=agent, world=world, **run)
+
+
+def check_reads_back(method: str, agent: AgentConfig, options: Mapping[str, Any]) -> None:
+    """MethodError when `method` with `options` is a config its name does not describe: the name it goes by
+    (`method_name`) must read back (`parse_method`) to the same method, every field that tells the methods of
+    its kind apart (their overrides, the modules' backends) equal. ``random`` with ``use_memory=False`` is
+    refused so (``random`` combines with no ablation), where ``ive`` with it is ``no-memory``."""
+    name = method_name(agent)
+    given = ", ".join(f"{key}={value!r}" for key, value in options.items())
+    for part in method.partition("@")[0].split("+"):
+        ignored = [key for key in options if key in get_method(part.strip()).ignores]
+        if ignored:
+            raise MethodError(f"the method {part.strip()!r} does not use {', '.join(ignored)} (its session ignores it)")
+    try:
+        back = parse_method(name)
+    except MethodError as error:
+        raise MethodError(f"{method!r} with {given} is no method ive can name: {error}") from None
+    same_kind = [m for m in METHODS.values() if type(m.agent) is type(agent)]
+    identity = {key for m in same_kind for key in m.overrides} | set(type(agent).module_fields)
+    differ = sorted(key for key in identity if getattr(back, key, None) != getattr(agent, key, None))
+    if differ:
+        raise MethodError(f"{method!r} with {given} reads back as {name!r}, which differs in {', '.join(differ)}")

@@ -47,8 +47,9 @@ class RLSettings(AgentConfig):
         image_size: (height, width) of the observation: the top view (128 x 256) downscaled with a box
             filter, aspect ratio kept; channel-first uint8 RGB.
         rotation: whether the action has a fifth component, the rotation of the placed object.
-        batch_size, learning_rate, gamma, net_arch, features_dim: SB3 SAC (CnnPolicy, NatureCNN); polyak_tau:
-            its soft target update coefficient (SB3's `tau`, renamed: `tau` is the loop's retrieval threshold).
+        batch_size, learning_rate, gamma, net_arch, features_dim: SB3 SAC's (CnnPolicy, NatureCNN).
+        polyak_tau: SAC's soft target update coefficient (SB3's `tau`, renamed: `tau` is the loop's retrieval
+            threshold).
         initial_temperature: SAC's entropy temperature alpha at the start; it is then tuned
             automatically (target entropy -dim(action)). 0.1, as RE3's official SAC configuration
             (SB3's default, 1.0, lets the entropy bonus swamp rewards of the size intrinsic rewards have).
