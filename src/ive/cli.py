@@ -11,7 +11,7 @@ import sqlite3
 import sys
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -347,6 +347,7 @@ def _with_knobs(command, panels: dict[str, str], skip: tuple[str, ...]):
             continue
         kinds = ", ".join(kind for kind, _ in knob.configs)
         help_text = f"{knob.help or knob.field} (default {knob.default_text()}; {kinds} agents)"
+        annotation: Any
         if knob.kind == "bool":
             flag = f"{knob.flag}/--no-{knob.flag[2:]}"
             option = typer.Option(flag, help=help_text, rich_help_panel="Method knobs", show_default=False)

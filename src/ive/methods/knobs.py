@@ -215,8 +215,8 @@ def _shape(hint: Any) -> tuple[str, bool] | None:
     if hint in (bool, int, float, str):
         return (hint.__name__, optional)
     if origin is tuple:
-        args = typing.get_args(hint)
-        item = args[0] if args and (len(args) == 2 and args[1] is Ellipsis or len(set(args)) == 1) else None
+        items = typing.get_args(hint)
+        item = items[0] if items and (len(items) == 2 and items[1] is Ellipsis or len(set(items)) == 1) else None
         if item is int:
             return ("ints", optional)
         if item is str:
