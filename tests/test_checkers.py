@@ -14,7 +14,6 @@ from ive.agent.symbolic import SkillEffectModel, SymbolicExplorer
 from ive.agent.types import Proposal
 from ive.perception import DropPoint
 from ive.scene.memory import Memory
-from ive.sim import TabletopEnv
 from ive.testing import (
     PAINTED_OBJECTS,
     ExplorerCheckError,
@@ -25,13 +24,6 @@ from ive.testing import (
     default_context,
 )
 from ive.tools import DEFAULT_TOOLS, InPlace, ObjectParam, RotateTool, Skill, Tool, ToolBox, ToolSpec, tool_box
-
-
-@pytest.fixture(scope="module")
-def vima5():
-    with TabletopEnv("vima5", seed=3) as env:
-        yield env
-
 
 # --- tools ---------------------------------------------------------------------------------------------------
 

@@ -20,7 +20,7 @@ from ive.downstream.data import load_run  # noqa: E402
 from ive.downstream.policy import DiffusionPolicy  # noqa: E402
 from ive.downstream.spatial import SpatialActionPolicy  # noqa: E402
 from ive.downstream.topdown import TopDownGrid  # noqa: E402
-from ive.methods import config_for, explore, make_world  # noqa: E402
+from ive.methods import config_for, make_world  # noqa: E402
 from ive.runs.recorder import episode_seed  # noqa: E402
 
 
@@ -119,10 +119,8 @@ def test_retrieval_replays_the_transition_that_made_the_change_the_goal_asks_for
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("bc-run") / "random"
-    explore(config_for("random", steps=14, episode_length=7, seed=4, save_frames=False), out)
-    return out
+def run_dir(finished_run) -> Path:
+    return finished_run("random", steps=14, episode_length=7, seed=4, save_frames=False)
 
 
 def test_a_runs_transitions_become_maps_with_their_actions_on_the_grid(run_dir):

@@ -27,7 +27,7 @@ from ive.downstream.data import (
     neutral_set,
     normalize_actions,
 )
-from ive.methods import config_for, explore
+from ive.methods import config_for
 from ive.runs.recorder import episode_seed
 from ive.runs.store import StepRecord
 
@@ -35,10 +35,8 @@ LEARN_INSTALLED = all(importlib.util.find_spec(name) is not None for name in LEA
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("data") / "run"
-    explore(config_for("random", steps=14, episode_length=7, seed=5, save_frames=True), out)
-    return out
+def run_dir(finished_run) -> Path:
+    return finished_run("random", steps=14, episode_length=7, seed=5, save_frames=True)
 
 
 def test_transitions_chain_within_an_episode_and_skip_what_never_executed(run_dir):

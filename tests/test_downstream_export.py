@@ -27,7 +27,6 @@ pq = pytest.importorskip("pyarrow.parquet")
 
 from ive.downstream.data import load_run  # noqa: E402
 from ive.downstream.export import DEFAULT_FEATURES, REST_XY, STATE_NAMES, export_lerobot  # noqa: E402
-from ive.methods import config_for, explore  # noqa: E402
 
 STATS = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
 IMAGE_KEYS = ("observation.images.top", "observation.images.front")
@@ -36,11 +35,9 @@ LEROBOT_VERSION = "0.4.4"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
+def run_dir(finished_run) -> Path:
     """The random tool selector, 12 interactions in two episodes of 6, frames saved (some skills fail unexecuted)."""
-    out = tmp_path_factory.mktemp("export") / "run"
-    explore(config_for("random", steps=12, episode_length=6, seed=3, save_frames=True), out)
-    return out
+    return finished_run("random", steps=12, episode_length=6, seed=3, save_frames=True)
 
 
 @pytest.fixture(scope="module")

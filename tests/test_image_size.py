@@ -45,13 +45,6 @@ def decoded(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)))
 
 
-@pytest.fixture(scope="module")
-def vima5():
-    env = TabletopEnv(preset="vima5", seed=0)
-    yield env
-    env.close()
-
-
 def one_cycle(env: TabletopEnv, image_size: tuple[int, int] | None) -> tuple[ScriptedChatModel, list]:
     """One cycle of the loop over `env` with a scripted model explorer (perception describer, symbolic verifier):
     the model, and each interaction's (skill, outcome message, agent graph after) as the loop saw them."""

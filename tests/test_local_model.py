@@ -36,7 +36,6 @@ from ive.models import ChatRequest, Message, ModelError, llama_cpp_local
 from ive.runs.config import ConfigError, ExploreConfig
 from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory
-from ive.sim import TabletopEnv
 from ive.testing import ScriptedChatModel
 from ive.tools import DEFAULT_TOOLS
 
@@ -55,13 +54,6 @@ VERIFIER_REPLY = "<start_decision>\nYES\n<end_decision>\n<start_reason>\n<end_re
 
 def reply_for(request: ChatRequest) -> str:
     return {"describer": GRAPH_REPLY, "explorer": EXPLORER_REPLY, "verifier": VERIFIER_REPLY}[request.module]
-
-
-@pytest.fixture(scope="module")
-def vima5():
-    env = TabletopEnv(preset="vima5", seed=0)
-    yield env
-    env.close()
 
 
 @pytest.fixture

@@ -33,12 +33,6 @@ from ive.world import BACKGROUND_ID, PickPlaceResult, Robot
 BLOCKS = [ObjectSpec("block", "yellow"), ObjectSpec("block", "red"), ObjectSpec("round", "blue")]
 
 
-@pytest.fixture(scope="module")
-def vima5():
-    with TabletopEnv(preset="vima5", seed=0) as env:
-        yield env
-
-
 @pytest.fixture
 def blocks():
     with TabletopEnv(objects=BLOCKS, seed=1) as env:

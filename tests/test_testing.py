@@ -13,7 +13,6 @@ import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -39,15 +38,6 @@ from ive.testing import (
 from ive.world import CameraView, GroundTruth, Observation, PickPlaceResult, Robot
 
 # --- robots, whole and broken ---------------------------------------------------------------------
-
-
-@pytest.fixture
-def vima5() -> Iterator[TabletopEnv]:
-    env = TabletopEnv(preset="vima5")
-    try:
-        yield env
-    finally:
-        env.close()
 
 
 class Tampered:

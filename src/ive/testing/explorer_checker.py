@@ -17,13 +17,15 @@ of its own or one given; each part is a public function too:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ive.agent.types import ExplorerContext, Feedback, ModuleFailed, Proposal, Verdict
 from ive.scene.graph import SceneGraph
 from ive.tools import Skill, ToolRegistry
 
 from .robots import PAINTED_OBJECTS, painted_observation
+
+if TYPE_CHECKING:  # the agent's types load when a check runs, so that importing ive.testing loads no agent
+    from ive.agent.types import ExplorerContext, Proposal
 
 
 class ExplorerCheckError(AssertionError):
@@ -33,6 +35,8 @@ class ExplorerCheckError(AssertionError):
 def default_context(objects: Sequence[str] = PAINTED_OBJECTS) -> ExplorerContext:
     """A context on the painted scene (`ive.testing.painted_observation`): `objects` on the table, no
     relations between them, no memory, no history."""
+    from ive.agent.types import ExplorerContext
+
     return ExplorerContext(SceneGraph(objects), painted_observation(objects))
 
 
@@ -78,6 +82,8 @@ def check_proposal(
     proposal: Any, context: ExplorerContext, *, tools: ToolRegistry | None = None, max_skills: int | None = None
 ) -> Proposal:
     """`proposal` is what the loop can execute for `context` (see the module docstring); returns it."""
+    from ive.agent.types import Proposal
+
     if not isinstance(proposal, Proposal):
         raise ExplorerCheckError(f"propose must return an ive.agent.types.Proposal, got {type(proposal).__name__}")
     if not isinstance(proposal.skills, tuple) or not all(isinstance(skill, Skill) for skill in proposal.skills):
@@ -133,6 +139,8 @@ def check_replan(
     max_skills: int | None = None,
 ) -> Proposal:
     """With `rejected` given back as the verifier's feedback, ``propose`` still returns a valid proposal."""
+    from ive.agent.types import ExplorerContext, Feedback, Verdict
+
     feedback = (*context.feedback, Feedback(rejected, Verdict(False, "rejected by check_explorer")))
     replanned = ExplorerContext(
         context.current,
@@ -146,6 +154,8 @@ def check_replan(
 
 
 def _propose(explorer: Any, context: ExplorerContext) -> Proposal:
+    from ive.agent.types import ModuleFailed
+
     try:
         return explorer.propose(context)
     except ModuleFailed as failure:
