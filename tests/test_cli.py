@@ -17,6 +17,7 @@ runner = CliRunner()
 def test_compare_then_report_from_the_command_line(tmp_path: Path):
     out = tmp_path / "cmp"
     args = ["compare", "--methods", "ive,random", "--seeds", "1", "--steps", "3", "--workers", "0", "--out", str(out)]
+    args += ["--empowerment-states", "2"]  # the path at a small size (the default 16 costs most of this test)
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "| ive" in result.output and "| random" in result.output
