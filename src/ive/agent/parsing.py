@@ -192,7 +192,7 @@ def _first_readable(
     candidates: Sequence[str], read: Callable[[str], GraphReading]
 ) -> tuple[GraphReading | None, list[str]]:
     """The result of `read` on the last candidate it accepts, and the errors of those it refused."""
-    errors = []
+    errors: list[str] = []
     for candidate in reversed(candidates):
         try:
             return read(candidate), errors

@@ -141,7 +141,8 @@ def register_agent_config(config_type: A) -> A:
         if AGENT_CONFIGS[kind] is not config_type:
             raise ValueError(f"an agent config of kind {kind!r} is registered already ({AGENT_CONFIGS[kind].__name__})")
         return config_type
-    return AGENT_CONFIGS.register(kind, config_type, stacklevel=2)
+    AGENT_CONFIGS.register(kind, config_type, stacklevel=2)
+    return config_type
 
 
 def agent_config_types() -> dict[str, type[AgentConfig]]:

@@ -76,7 +76,7 @@ def metrics_at(store: RunStore, interactions: int) -> dict[str, Any]:
     """The Appendix A metrics (unique scene graphs, entropy, information gain, count-based empowerment) of
     the run's first `interactions` interactions, on its evaluation graphs: what a comparison at an equal
     budget reads of a longer run (the paper also compares people with IVE over the first 50 transitions)."""
-    steps = []
+    steps: list[StepRecord] = []
     for step in store.steps():
         if len(steps) == interactions:
             break

@@ -37,7 +37,7 @@ def grid_overlay(view: CameraView, workspace: Workspace = DEFAULT_WORKSPACE, sca
         scale = max(1, math.ceil(GRID_MIN_HEIGHT / height))
     if scale < 1:
         raise ValueError(f"scale must be a positive integer, got {scale}")
-    image = Image.fromarray(view.rgb).resize((width * scale, height * scale), Image.NEAREST)
+    image = Image.fromarray(view.rgb).resize((width * scale, height * scale), Image.Resampling.NEAREST)
     draw = ImageDraw.Draw(image)
     line = max(1, round(height * scale / GRID_MIN_HEIGHT))
     dx, dy = workspace.cell_size

@@ -420,8 +420,8 @@ def _gzipped(pieces: Iterable[bytes]) -> Iterator[bytes]:
 def _set_path(document: Any, path: str, value: Any) -> None:
     """Set (or, for `MISSING`, remove) the field at a dotted `path` (``choices.0.message``) of `document`."""
     *parents, last = path.split(".")
-    for key in parents:
-        document = document[int(key)] if isinstance(document, list) else document[key]
+    for parent in parents:
+        document = document[int(parent)] if isinstance(document, list) else document[parent]
     key: Any = int(last) if isinstance(document, list) else last
     if value is MISSING:
         del document[key]

@@ -365,7 +365,10 @@ class ToolRegistry:
         errors: list[SkillError] = []
         for line_no, line in enumerate(text.splitlines(), start=1):
             for item in self.parse_line(line, names, line_no):
-                (skills if isinstance(item, Skill) else errors).append(item)
+                if isinstance(item, Skill):
+                    skills.append(item)
+                else:
+                    errors.append(item)
         return ParsedSkills(tuple(skills), tuple(errors))
 
     def parse_line(self, line: str, objects: Iterable[str], line_no: int = 1) -> list[Skill | SkillError]:
