@@ -308,6 +308,18 @@ class ObjectPose:
         return (self.extent_min, self.extent_max)
 
 
+def as_xyz(values: Sequence[float]) -> tuple[float, float, float]:
+    """Three numbers (a point, an extent) as a tuple of floats; ValueError for another count."""
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def as_quaternion(values: Sequence[float]) -> tuple[float, float, float, float]:
+    """Four numbers (x, y, z, w) as a tuple of floats; ValueError for another count."""
+    x, y, z, w = (float(v) for v in values)
+    return (x, y, z, w)
+
+
 @runtime_checkable
 class GroundTruth(Robot, Protocol):
     """A world a run can record and evaluate: a `Robot` that can be reset and measured. Never shown to the agent.

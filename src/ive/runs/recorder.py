@@ -26,7 +26,7 @@ from ive.models.accounting import CallTotals
 from ive.runs.config import ExploreConfig
 from ive.runs.store import CallRecord, CycleRecord, EpisodeRecord, PoseRecord, RunStore, Snapshot, StepRecord
 from ive.scene.graph import SceneGraph
-from ive.world import GroundTruth, Observation, PickPlaceResult, RestorableWorld, Workspace
+from ive.world import GroundTruth, Observation, PickPlaceResult, RestorableWorld, Workspace, as_quaternion, as_xyz
 
 logger = logging.getLogger(__name__)
 
@@ -68,8 +68,8 @@ def poses_of(world: GroundTruth) -> dict[str, PoseRecord]:
     """Ground-truth poses of every object, as the store records them."""
     poses = {}
     for name, pose in world.object_poses().items():
-        extent = tuple(float(hi - lo) for lo, hi in zip(pose.extent_min, pose.extent_max, strict=True))
-        poses[name] = PoseRecord(tuple(map(float, pose.position)), tuple(map(float, pose.orientation)), extent)
+        extent = as_xyz([hi - lo for lo, hi in zip(pose.extent_min, pose.extent_max, strict=True)])
+        poses[name] = PoseRecord(as_xyz(pose.position), as_quaternion(pose.orientation), extent)
     return poses
 
 

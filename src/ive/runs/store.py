@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from ive.models.accounting import ModelCallRecord
+from ive.world import as_quaternion, as_xyz
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -110,7 +111,7 @@ class PoseRecord:
 
     @classmethod
     def from_dict(cls, record: Mapping[str, Sequence[float]]) -> PoseRecord:
-        return cls(tuple(record["position"]), tuple(record["orientation"]), tuple(record["extent"]))
+        return cls(as_xyz(record["position"]), as_quaternion(record["orientation"]), as_xyz(record["extent"]))
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,8 @@ from ive.world import (
     Observation,
     PickPlaceResult,
     Workspace,
+    as_quaternion,
+    as_xyz,
     check_image_size,
 )
 
@@ -462,7 +464,7 @@ class TabletopEnv:
             rotation = np.reshape(p.getMatrixFromQuaternion(orientation), (3, 3))
             corners = obj.vertices @ rotation.T + position
             poses[obj.spec.name] = ObjectPose(
-                _floats(position), _floats(orientation), _floats(corners.min(axis=0)), _floats(corners.max(axis=0))
+                as_xyz(position), as_quaternion(orientation), as_xyz(corners.min(axis=0)), as_xyz(corners.max(axis=0))
             )
         return poses
 
@@ -523,12 +525,8 @@ class TabletopEnv:
                 toppled.append(names[i])
             if not self.workspace.contains(p1[0], p1[1]) or p1[2] < self.workspace.table_z - 0.05:
                 left.append(names[i])
-        rest = tuple(float(v) for v in after[index][0])
+        rest = as_xyz(after[index][0])
         return PickPlaceResult(names[index], pick, place, rest, tuple(left), tuple(toppled), tuple(moved), rotation)
-
-
-def _floats(values: Sequence[float]) -> tuple[float, ...]:
-    return tuple(float(v) for v in values)
 
 
 def _vector(name: str, what: str, values: object, size: int) -> tuple[float, ...]:
