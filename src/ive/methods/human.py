@@ -293,8 +293,8 @@ def hand_target(skill: Skill, workspace: Workspace) -> tuple[float, float, float
         cell, degrees = skill.args
         x, y = workspace.cell_center(cell)
         return x, y, float(degrees)
-    right, down, degrees = (float(v) for v in skill.args)
-    return workspace.x_min + down / 100, workspace.y_min + right / 100, degrees
+    right, down, turn = (float(v) for v in skill.args)
+    return workspace.x_min + down / 100, workspace.y_min + right / 100, turn
 
 
 def hand_point(x: float, y: float, workspace: Workspace) -> tuple[float, float]:

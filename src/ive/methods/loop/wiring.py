@@ -17,7 +17,7 @@ from ive.agent.symbolic import (
     SymbolicVerifier,
     ToolFeasibility,
 )
-from ive.agent.types import ModelCall, Transition, Verdict, VerifierContext
+from ive.agent.types import Describer, ModelCall, Transition, Verdict, Verifier, VerifierContext
 from ive.models.base import ChatModel
 from ive.perception import DETAILED_RELATIONS as AGENT_RELATIONS
 from ive.perception.relations import projected_edges
@@ -123,7 +123,7 @@ def _vlm_modules(
 ):
     """The VLM describer, verifier and explorer over `models`: the perception describer (`detailed` or
     not) where no model describes, None for a module without a model."""
-    describer = PerceptionDescriber(objects, workspace, detailed=detailed)
+    describer: Describer = PerceptionDescriber(objects, workspace, detailed=detailed)
     if not models:
         return describer, None, None
     from ive.agent import VLMDescriber, VLMExplorer, VLMVerifier
@@ -136,7 +136,7 @@ def _vlm_modules(
     if "describer" in models:
         grammar = describer_grammar(objects) if accepts_grammar(models["describer"]) else None
         describer = VLMDescriber(models["describer"], objects, grammar=grammar, scene_text=text)
-    verifier = None
+    verifier: Verifier | None = None
     if "verifier" in models and agent.use_verifier:
         grammar = verifier_grammar() if accepts_grammar(models["verifier"]) else None
         verifier = VLMVerifier(
