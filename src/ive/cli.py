@@ -211,7 +211,9 @@ def explore(
         limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
         if resume is not None:
             if knobs:
-                raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(_flags(knobs))}")
+                raise ConfigError(
+                    f"--resume continues a run with its own settings; drop {', '.join(map(_flag, knobs))}"
+                )
             config = resumed_config(resume, limits)
         else:
             chosen = {
@@ -296,8 +298,11 @@ KNOB_PREFIX = "knob__"
 """What the parameters of the generated knob options are called (``knob__min_height`` for ``--min-height``)."""
 
 
-def _flags(knobs) -> list[str]:
-    return [_KNOB_FLAGS.get(name, "--" + name.replace("_", "-")) for name in knobs]
+def _flag(field: str) -> str:
+    """The flag that sets an agent field: its hand-written one (`_KNOB_FLAGS`) or the field's own name."""
+    from ive.methods.knobs import flag_of
+
+    return _KNOB_FLAGS.get(field, flag_of(field))
 
 
 def _read_knobs(given: dict[str, str]) -> dict:
@@ -312,7 +317,7 @@ def _check_knobs_apply(method: str, knobs: dict) -> None:
     """ConfigError for a knob the method does not take (`ive.methods.knobs.check_knobs`), named by its flag."""
     from ive.methods.knobs import check_knobs
 
-    check_knobs(method, knobs, lambda field: _KNOB_FLAGS.get(field, "--" + field.replace("_", "-")))
+    check_knobs(method, knobs, _flag)
 
 
 def _with_knobs(command, panels: dict[str, str], skip: tuple[str, ...]):
@@ -706,17 +711,6 @@ def compare(
         raise typer.Exit(code=1)
 
 
-def _identity_fields() -> tuple[str, ...]:
-    """The agent fields that tell methods apart (their overrides, the modules' backends): a comparison names
-    them in its methods (``rule``, ``no-memory``, ``ive@gpt-4o``), not as options."""
-    from ive.methods import methods
-    from ive.runs.config import agent_config_types
-
-    fixed = {key for method in methods().values() for key in method.overrides}
-    modules = {key for config in agent_config_types().values() for key in config.module_fields}
-    return tuple(sorted(fixed | modules))
-
-
 _COMPARE_PANELS = {
     **dict.fromkeys(("out", "methods", "seeds", "runs"), "What to compare"),
     **dict.fromkeys(("steps", "preset", "episode_length", "n_objects", "oracle", "frames"), "Each run"),
@@ -727,7 +721,16 @@ _COMPARE_PANELS = {
 _COMPARE_FIELDS = ("pretrain_steps", "max_calls", "max_cost", "scene_as_text", "image_size")
 """The agent fields `ive compare`'s own options set."""
 
-app.command("compare")(_with_knobs(compare, _COMPARE_PANELS, _COMPARE_FIELDS + _identity_fields()))
+
+def _register_compare() -> None:
+    """`ive compare`, offering no knob that tells methods apart (`identity_fields`): a comparison names those
+    in its methods (``rule``, ``no-memory``, ``ive@gpt-4o``), not as options."""
+    from ive.methods.registry import identity_fields
+
+    app.command("compare")(_with_knobs(compare, _COMPARE_PANELS, (*_COMPARE_FIELDS, *sorted(identity_fields()))))
+
+
+_register_compare()
 
 
 def _compare_downstream(out: Path, tiny: bool) -> None:

@@ -24,7 +24,8 @@ from typing import Any
 from ive.methods import check_config, config_for, explore, get_method, parse_method, resume
 from ive.methods.evaluate import evaluate
 from ive.methods.human import HUMAN_MODES
-from ive.methods.knobs import check_knobs, ignored_fields
+from ive.methods.knobs import check_knobs, flag_of
+from ive.methods.registry import ignored_fields
 from ive.runs.config import AgentConfig, ConfigError, ExploreConfig, WorldConfig
 from ive.runs.recorder import CONFIG_FILE, STORE_FILE, Progress
 from ive.runs.store import RunStore, RunStoreError
@@ -462,7 +463,7 @@ def plan_jobs(
     shared = dict(options or {})
     for key in shared:
         if key not in _WORLD_OPTIONS and key not in MODEL_OPTIONS and not any(hasattr(a, key) for a in agents.values()):
-            raise CompareError(f"--{key.replace('_', '-')} applies to none of the methods {', '.join(methods)}")
+            raise CompareError(f"{flag_of(key)} applies to none of the methods {', '.join(methods)}")
     jobs = []
     for method in methods:
         agent = agents[method]

@@ -19,7 +19,7 @@ from typing import Any
 
 from ive.runs.config import AGENT_CONFIGS, AgentConfig, ConfigError
 
-from .registry import METHODS, MethodError, get_method, parse_method
+from .registry import METHODS, MethodError, ignored_fields, named_methods, parse_method
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Knob:
 
     @property
     def flag(self) -> str:
-        return "--" + self.field.replace("_", "-")
+        return flag_of(self.field)
 
     def default_text(self) -> str:
         """The defaults, per config kind where they differ: ``3`` or ``loop: 3; stacker: 2``."""
@@ -95,25 +95,19 @@ def check_knobs(
     (--explorer for ``rule``, --algorithm for ``sac-rnd``) set otherwise, so the name would not read back to
     the config."""
     agent = parse_method(method)
-    names = [part.strip() for part in method.partition("@")[0].split("+")]
     ignored = ignored_fields(method)
     for field, value in knobs.items():
         if not hasattr(agent, field) or field in ignored:
             if lacking_ok:
                 continue
             raise MethodError(f"{flag(field)} does not apply to the method {method!r}")
-        for name in names:
-            fixed = get_method(name).overrides
+        for named in named_methods(method):
+            fixed = named.overrides
             if field in fixed and value != fixed[field]:
                 raise MethodError(
-                    f"{flag(field)} is what the method {name!r} sets ({field}={fixed[field]!r}): name the method "
-                    "you mean instead (ive list methods)"
+                    f"{flag(field)} is what the method {named.name!r} sets ({field}={fixed[field]!r}): name the "
+                    "method you mean instead (ive list methods)"
                 )
-
-
-def ignored_fields(method: str) -> set[str]:
-    """The agent fields that `method`'s registered names say their sessions ignore (`Method.ignores`)."""
-    return {field for part in method.partition("@")[0].split("+") for field in get_method(part.strip()).ignores}
 
 
 def read_knob(knob: Knob, text: str) -> Any:

@@ -148,6 +148,25 @@ def get_method(name: str) -> Method:
     return METHODS[name]
 
 
+def named_methods(text: str) -> list[Method]:
+    """The registered methods a method name joins with ``+`` (``rule+no-memory``), backends after ``@`` left
+    out; MethodError for a name that is not registered."""
+    return [get_method(part.strip()) for part in text.strip().partition("@")[0].split("+")]
+
+
+def ignored_fields(text: str) -> set[str]:
+    """The agent fields that the sessions of the methods `text` names do not read (`Method.ignores`)."""
+    return {field for method in named_methods(text) for field in method.ignores}
+
+
+def identity_fields(config_type: type[AgentConfig] | None = None) -> set[str]:
+    """The agent fields that tell registered methods apart (of `config_type`'s kind, or of every kind): the
+    fields a method's name sets (its overrides) and the modules' backends (what follows ``@``)."""
+    same_kind = [m for m in METHODS.values() if config_type is None or type(m.agent) is config_type]
+    modules = {field for m in same_kind for field in type(m.agent).module_fields}
+    return {field for m in same_kind for field in m.overrides} | modules
+
+
 def parse_method(text: str) -> AgentConfig:
     """The agent config a method name means: ``ive``, ``no-memory+no-verifier``, ``rule@replay:DIR``,
     ``ive@explorer=gpt-4o``, ``no-memory@describer=ollama:qwen2.5vl,explorer=gpt-4o``.
@@ -159,8 +178,8 @@ def parse_method(text: str) -> AgentConfig:
     first and pairs after it: every free module on the spec but those.
     """
     name, at, backends = text.strip().partition("@")
-    parts = [p.strip() for p in name.split("+")]
-    chosen = [get_method(part) for part in parts]
+    chosen = named_methods(name)
+    parts = [method.name for method in chosen]
     if len(chosen) > 1:
         for method in chosen:
             if not method.combines:
@@ -291,16 +310,14 @@ def check_reads_back(method: str, agent: AgentConfig, options: Mapping[str, Any]
     refused so (``random`` combines with no ablation), where ``ive`` with it is ``no-memory``."""
     name = method_name(agent)
     given = ", ".join(f"{key}={value!r}" for key, value in options.items())
-    for part in method.partition("@")[0].split("+"):
-        ignored = [key for key in options if key in get_method(part.strip()).ignores]
-        if ignored:
-            raise MethodError(f"the method {part.strip()!r} does not use {', '.join(ignored)} (its session ignores it)")
+    ignored = [key for key in options if key in ignored_fields(method)]
+    if ignored:
+        raise MethodError(f"the method {method!r} does not use {', '.join(ignored)} (its session ignores it)")
     try:
         back = parse_method(name)
     except MethodError as error:
         raise MethodError(f"{method!r} with {given} is no method ive can name: {error}") from None
-    same_kind = [m for m in METHODS.values() if type(m.agent) is type(agent)]
-    identity = {key for m in same_kind for key in m.overrides} | set(type(agent).module_fields)
+    identity = identity_fields(type(agent))
     differ = sorted(key for key in identity if getattr(back, key, None) != getattr(agent, key, None))
     if differ:
         raise MethodError(f"{method!r} with {given} reads back as {name!r}, which differs in {', '.join(differ)}")
