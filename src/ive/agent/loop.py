@@ -38,6 +38,7 @@ from ive.agent.types import (
     Verdict,
     Verifier,
     VerifierContext,
+    check_is_explorer,
 )
 from ive.perception import perceive
 from ive.scene.graph import SceneGraph
@@ -189,11 +190,7 @@ class ExplorationLoop:
         effects: LearnsFromSkills | None = None,
         seed: int = 0,
     ) -> None:
-        if not isinstance(explorer, Explorer):
-            missing = [name for name in ("propose", "reseed") if not callable(getattr(explorer, name, None))]
-            raise TypeError(
-                f"{type(explorer).__name__} is no ive.agent.types.Explorer: it has no {' or '.join(missing)}"
-            )
+        check_is_explorer(explorer)
         self.robot = robot
         self.describer = describer
         self.explorer = explorer

@@ -202,7 +202,6 @@ class Describer(Protocol):
 
 
 @runtime_checkable
-@runtime_checkable
 class Explorer(Protocol):
     """The Explorer: imagines a novel next scene graph and the skills that should reach it.
 
@@ -219,6 +218,13 @@ class Explorer(Protocol):
     def propose(self, context: ExplorerContext) -> Proposal: ...
 
     def reseed(self, seed: Sequence[int] | int) -> None: ...
+
+
+def check_is_explorer(explorer: object) -> None:
+    """TypeError naming what `explorer` lacks of the `Explorer` protocol (the loop's and `ive.testing`'s check)."""
+    missing = [name for name in ("propose", "reseed") if not callable(getattr(explorer, name, None))]
+    if missing:
+        raise TypeError(f"{type(explorer).__name__} is no ive.agent.types.Explorer: it has no {' or '.join(missing)}")
 
 
 @runtime_checkable

@@ -23,6 +23,7 @@ from ive.scene.graph import SceneGraph
 from ive.tools import Skill, ToolRegistry
 
 from .robots import PAINTED_OBJECTS, painted_observation
+from .tool_checker import ToolCheckError, check_skill_reads_back
 
 if TYPE_CHECKING:  # the agent's types load when a check runs, so that importing ive.testing loads no agent
     from ive.agent.types import ExplorerContext, Proposal
@@ -70,12 +71,13 @@ def check_explorer(
 
 
 def check_explorer_members(explorer: Any) -> None:
-    """`explorer` has ``propose(context)`` and ``reseed(seed)``, both callable."""
-    missing = [name for name in ("propose", "reseed") if not callable(getattr(explorer, name, None))]
-    if missing:
-        raise ExplorerCheckError(
-            f"{type(explorer).__name__} is no ive.agent.types.Explorer: it has no {' or '.join(missing)}"
-        )
+    """`explorer` has ``propose(context)`` and ``reseed(seed)``, both callable (`check_is_explorer`)."""
+    from ive.agent.types import check_is_explorer
+
+    try:
+        check_is_explorer(explorer)
+    except TypeError as error:
+        raise ExplorerCheckError(str(error)) from None
 
 
 def check_proposal(
@@ -94,10 +96,10 @@ def check_proposal(
         if strangers:
             raise ExplorerCheckError(f"the skill {str(skill)!r} names {strangers}, which the scene does not hold")
         if tools is not None:
-            parsed = tools.parse(str(skill), sorted(objects))
-            if parsed.errors or parsed.skills != (skill,):
-                errors = "; ".join(str(error) for error in parsed.errors)
-                raise ExplorerCheckError(f"the tools do not read the skill {str(skill)!r} back: {errors or parsed}")
+            try:
+                check_skill_reads_back(tools, skill, sorted(objects))
+            except ToolCheckError as error:
+                raise ExplorerCheckError(f"the tools do not read the skill {str(skill)!r} back: {error}") from None
     if max_skills is not None and len(proposal.skills) > max_skills:
         raise ExplorerCheckError(f"a plan may hold {max_skills} skills at most, this one {len(proposal.skills)}")
     desired = proposal.desired
