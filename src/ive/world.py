@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol, overload, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, cast, overload, runtime_checkable
 
 import numpy as np
 
@@ -418,7 +418,11 @@ class WorldWrapper(RobotWrapper):
 
     def __init__(self, world: GroundTruth) -> None:
         super().__init__(world)
-        self.world = world
+
+    @property
+    def world(self) -> GroundTruth:
+        """The wrapped world: `robot`, as the ground truth it is."""
+        return cast(GroundTruth, self.robot)
 
     @property
     def workspace(self) -> Workspace:
