@@ -202,7 +202,10 @@ def test_a_missing_extra_is_named_with_the_command_that_installs_it():
 def test_the_export_asks_for_its_light_extra_not_for_torch(monkeypatch):
     from ive.downstream import config
 
-    real = importlib.util.find_spec
-    monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None if name == "av" else real(name))
-    with pytest.raises(DownstreamError, match=r"needs av, which is not installed: pip install 'ive\[export\]'"):
+    real = importlib.util.find_spec  # neither installed, whatever this environment has (CI without extras too)
+    absent = ("pyarrow", "av")
+    monkeypatch.setattr(config.importlib.util, "find_spec", lambda name: None if name in absent else real(name))
+    with pytest.raises(
+        DownstreamError, match=r"needs pyarrow and av, which are not installed: pip install 'ive\[export\]'"
+    ):
         config.require("pyarrow", "av")
