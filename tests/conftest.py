@@ -1,8 +1,10 @@
-"""The fixtures every test module shares: ive's tabletop, finished tiny runs, and the fakes of `ive.testing`
-(a loopback OpenAI-compatible server, a scripted chat model, a robot whose world never changes)."""
+"""The fixtures every test module shares: ive's tabletop, finished tiny runs, the fakes of `ive.testing`
+(a loopback OpenAI-compatible server, a scripted chat model, a robot whose world never changes), and the one
+headless browser the page tests drive."""
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -56,3 +58,22 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path
         return made[key]
 
     return make
+
+
+CHROMIUM = next((shutil.which(name) for name in ("chromium", "chromium-browser") if shutil.which(name)), None)
+CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync", "--no-first-run",
+                  "--disable-dev-shm-usage"]  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[object]:
+    """Headless Chromium driven by Playwright: Debian's /usr/bin/chromium, so no browser download. Skips with the
+    reason when Playwright (the test extra) or Chromium (``apt-get install chromium``) is absent."""
+    sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright is not installed (pip install playwright)")
+    if CHROMIUM is None:
+        pytest.skip("headless Chromium is not installed (Debian: apt-get install chromium)")
+    with sync_api.sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_FLAGS, headless=True)
+        yield chromium
+        chromium.close()

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import shutil
 import threading
 import time
 from collections.abc import Iterator
@@ -32,28 +31,9 @@ from ive.play import PlayServer, PlaySession, create_app
 from ive.runs.store import RunStore
 from ive.world import BACKGROUND_ID, DEFAULT_WORKSPACE
 
-playwright_api = pytest.importorskip(
-    "playwright.sync_api", reason="Playwright is not installed (pip install playwright)"
-)
-
-CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser") if shutil.which(n)), None)
-pytestmark = [
-    pytest.mark.skipif(
-        CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install chromium)"
-    ),
-    pytest.mark.slow,
-]
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-         "--disable-sync", "--no-first-run"]  # fmt: skip
+pytest.importorskip("playwright.sync_api", reason="Playwright is not installed (pip install playwright)")
+pytestmark = pytest.mark.slow  # the `browser` fixture (tests/conftest.py) skips without Chromium
 STACK = "move(green star, Stacked On, yellow block)"
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[object]:
-    with playwright_api.sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=FLAGS, headless=True)
-        yield chromium
-        chromium.close()
 
 
 @dataclass

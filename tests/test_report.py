@@ -1,25 +1,18 @@
 """`ive report`: one self-contained HTML page per run or comparison, checked as HTML and in headless Chromium.
 
-The browser checks drive Debian's Chromium over the DevTools protocol on a pipe (`--remote-debugging-pipe`,
-no port, no extra Python package): console errors and uncaught exceptions, every request the page makes,
-whether each image decoded, and a screenshot whose figure regions must hold the figures' colours. Each
-check is also run on a page built to fail it, so a check that cannot fail would be noticed.
+The browser checks drive Debian's Chromium through Playwright (the shared `browser` fixture of
+tests/conftest.py): console errors and uncaught exceptions, every request the page makes, whether each image
+decoded, and a screenshot whose figure regions must hold the figures' colours. Each check is also run on a
+page built to fail it, so a check that cannot fail would be noticed.
 """
 
 from __future__ import annotations
 
 import base64
-import contextlib
-import fcntl
 import html
 import io
-import json
-import os
 import re
-import select
 import shutil
-import subprocess
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,13 +135,9 @@ def assert_self_contained(page: str) -> None:
 
 # --- headless Chromium -----------------------------------------------------------------------------
 
-CHROMIUM = next((shutil.which(name) for name in ("chromium", "chromium-browser") if shutil.which(name)), None)
-needs_chromium = pytest.mark.skipif(
-    CHROMIUM is None, reason="headless Chromium is not installed (Debian: apt-get install -y chromium)"
-)
-FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--disable-dev-shm-usage")  # fmt: skip
+IMAGES_JS = """() => new Promise(done => requestAnimationFrame(() => done([...document.images].map(i => ({
+    alt: i.alt, complete: i.complete, width: i.naturalWidth, box: i.getBoundingClientRect().toJSON(),
+    shown: i.getClientRects().length > 0})))))"""
 
 
 @dataclass
@@ -161,127 +150,24 @@ class Loaded:
     screenshot: Image.Image = field(repr=False)
 
 
-class Chromium:
-    """Headless Chromium driven over the DevTools protocol on a pipe: JSON messages, each ended by a NUL."""
-
-    def __init__(self, profile: Path) -> None:
-        to_browser, self._write = os.pipe()
-        self._read, from_browser = os.pipe()
-        to_browser, from_browser = _moved_above_9(to_browser), _moved_above_9(from_browser)
-        # Chromium reads fd 3 and writes fd 4. The pipe's ends sit above 9, so neither is one of those two,
-        # and bash (unlike dash) can redirect from them.
-        script = f'exec "$0" "$@" 3<&{to_browser} 4>&{from_browser} {to_browser}<&- {from_browser}>&-'
-        command = ["bash", "-c", script, CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-pipe",
-                   "about:blank"]  # fmt: skip
-        self.process = subprocess.Popen(
-            command, pass_fds=(to_browser, from_browser), stdin=subprocess.DEVNULL,
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        os.close(to_browser)
-        os.close(from_browser)
-        self._buffer = b""
-        self._id = 0
-        self.events: list[dict] = []
-
-    def send(self, method: str, params: dict | None = None, session: str | None = None, timeout: float = 30) -> dict:
-        self._id += 1
-        message = {"id": self._id, "method": method, "params": params or {}}
-        if session:
-            message["sessionId"] = session
-        os.write(self._write, json.dumps(message).encode() + b"\0")
-        deadline = time.monotonic() + timeout
-        while True:
-            reply = self._next(deadline)
-            if reply.get("id") == self._id:
-                if "error" in reply:
-                    raise RuntimeError(f"{method}: {reply['error']}")
-                return reply.get("result", {})
-            self.events.append(reply)
-
-    def wait_for(self, method: str, timeout: float = 30) -> dict:
-        deadline = time.monotonic() + timeout
-        while not any(e.get("method") == method for e in self.events):
-            self.events.append(self._next(deadline))
-        return next(e for e in self.events if e.get("method") == method)
-
-    def _next(self, deadline: float) -> dict:
-        while b"\0" not in self._buffer:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise TimeoutError("Chromium sent nothing in time")
-            if select.select([self._read], [], [], left)[0]:
-                chunk = os.read(self._read, 1 << 20)
-                if not chunk:
-                    raise RuntimeError("Chromium closed the DevTools pipe")
-                self._buffer += chunk
-        message, self._buffer = self._buffer.split(b"\0", 1)
-        return json.loads(message)
-
-    def load(self, page: Path, open_first_details: bool = False) -> Loaded:
-        """Open `page` in a new tab of WIDTH x HEIGHT and collect what it did."""
-        self.events.clear()
-        target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
-        session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
-        for domain in ("Page", "Runtime", "Log", "Network"):
-            self.send(f"{domain}.enable", session=session)
-        metrics = {"width": WIDTH, "height": HEIGHT, "deviceScaleFactor": 1, "mobile": False}
-        self.send("Emulation.setDeviceMetricsOverride", metrics, session=session)
-        self.send("Page.navigate", {"url": page.resolve().as_uri()}, session=session)
-        self.wait_for("Page.loadEventFired")
+def load(browser, page_file: Path, open_first_details: bool = False) -> Loaded:
+    """Open `page_file` in a new WIDTH x HEIGHT page and collect what it did: uncaught exceptions, console
+    errors (failed loads included), every request, each image's state, and a screenshot."""
+    errors: list[str] = []
+    requests: list[str] = []
+    page = browser.new_page(viewport={"width": WIDTH, "height": HEIGHT})
+    try:
+        page.on("pageerror", lambda error: errors.append(str(error)))
+        page.on("console", lambda message: errors.append(message.text) if message.type in ("error", "assert") else None)
+        page.on("request", lambda request: requests.append(request.url))
+        page.goto(page_file.resolve().as_uri(), wait_until="load")
         if open_first_details:
-            expression = "document.querySelector('details:not(.inner)').open = true"
-            self.send("Runtime.evaluate", {"expression": expression}, session=session)
-        images_js = (
-            "new Promise(done => requestAnimationFrame(() => done(JSON.stringify([...document.images].map(i => "
-            "({alt: i.alt, complete: i.complete, width: i.naturalWidth, box: i.getBoundingClientRect().toJSON(), "
-            "shown: i.getClientRects().length > 0}))))))"
-        )
-        found = self.send(
-            "Runtime.evaluate", {"expression": images_js, "returnByValue": True, "awaitPromise": True}, session=session
-        )
-        shot = self.send("Page.captureScreenshot", {"format": "png"}, session=session)
-        self.send("Target.closeTarget", {"targetId": target})
-        requests = [
-            e["params"]["request"]["url"] for e in self.events if e.get("method") == "Network.requestWillBeSent"
-        ]
-        return Loaded(
-            errors=console_errors(self.events),
-            requests=requests,
-            images=json.loads(found["result"]["value"]),
-            screenshot=Image.open(io.BytesIO(base64.b64decode(shot["data"]))).convert("RGB"),
-        )  # fmt: skip
-
-    def close(self) -> None:
-        with contextlib.suppress(RuntimeError, TimeoutError, OSError):
-            self.send("Browser.close", timeout=10)
-        try:
-            self.process.wait(10)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait()
-        os.close(self._write)
-        os.close(self._read)
-
-
-def _moved_above_9(fd: int) -> int:
-    moved = fcntl.fcntl(fd, fcntl.F_DUPFD, 10)
-    os.close(fd)
-    return moved
-
-
-def console_errors(events: list[dict]) -> list[str]:
-    """Uncaught exceptions, console.error/assert calls and error log entries (failed loads included)."""
-    errors = []
-    for event in events:
-        method, params = event.get("method"), event.get("params", {})
-        if method == "Runtime.exceptionThrown":
-            details = params["exceptionDetails"]
-            errors.append(details.get("exception", {}).get("description") or details.get("text", "exception"))
-        elif method == "Runtime.consoleAPICalled" and params.get("type") in ("error", "assert"):
-            errors.append(" ".join(str(a.get("value", a.get("description", ""))) for a in params.get("args", [])))
-        elif method == "Log.entryAdded" and params["entry"].get("level") == "error":
-            errors.append(params["entry"].get("text", ""))
-    return errors
+            page.evaluate("document.querySelector('details:not(.inner)').open = true")
+        images = page.evaluate(IMAGES_JS)
+        shot = page.screenshot()
+    finally:
+        page.close()
+    return Loaded(errors, requests, images, Image.open(io.BytesIO(shot)).convert("RGB"))
 
 
 def offsite_requests(loaded: Loaded) -> list[str]:
@@ -319,18 +205,8 @@ def figure_problems(loaded: Loaded, captions: list[str], colours: list[tuple[int
     return problems
 
 
-@pytest.fixture(scope="module")
-def chromium(tmp_path_factory):
-    if CHROMIUM is None:
-        pytest.skip("headless Chromium is not installed (Debian: apt-get install -y chromium)")
-    browser = Chromium(tmp_path_factory.mktemp("chromium-profile"))
-    yield browser
-    browser.close()
-
-
-@needs_chromium
-def test_the_comparison_report_renders_its_figures_in_chromium(comparison: Path, chromium: Chromium):
-    loaded = chromium.load(comparison / REPORT_FILE)
+def test_the_comparison_report_renders_its_figures_in_chromium(comparison: Path, browser):
+    loaded = load(browser, comparison / REPORT_FILE)
     assert loaded.errors == []
     assert offsite_requests(loaded) == []
     page = np.asarray(loaded.screenshot)
@@ -340,9 +216,8 @@ def test_the_comparison_report_renders_its_figures_in_chromium(comparison: Path,
     assert all(i["complete"] and i["width"] > 0 for i in loaded.images)
 
 
-@needs_chromium
-def test_a_run_report_renders_and_its_timeline_opens_in_chromium(comparison: Path, chromium: Chromium):
-    loaded = chromium.load(comparison / "ive" / "seed0" / REPORT_FILE, open_first_details=True)
+def test_a_run_report_renders_and_its_timeline_opens_in_chromium(comparison: Path, browser):
+    loaded = load(browser, comparison / "ive" / "seed0" / REPORT_FILE, open_first_details=True)
     assert loaded.errors == [] and offsite_requests(loaded) == []
     assert figure_problems(loaded, ["Unique evaluation scene graphs"], [TAB_BLUE]) == []
     assert figure_problems(loaded, ["Entropy of visited graphs"], [TAB_ORANGE]) == []
@@ -353,14 +228,13 @@ def test_a_run_report_renders_and_its_timeline_opens_in_chromium(comparison: Pat
     assert all(i["box"]["width"] <= 140 for i in shown)  # thumbnails, not full frames
 
 
-@needs_chromium
-def test_the_browser_checks_fail_on_a_broken_page(comparison: Path, chromium: Chromium, tmp_path: Path):
+def test_the_browser_checks_fail_on_a_broken_page(comparison: Path, browser, tmp_path: Path):
     page = (comparison / REPORT_FILE).read_text()
     broken = tmp_path / "broken.html"
     corrupt = re.sub(r'src="data:image/png;base64,[^"]{64}', 'src="data:image/png;base64,AAAA', page)
     broken.write_text(corrupt.replace("</body>", '<img src="http://127.0.0.1:9/x.png" alt="offsite">'
                                                  "<script>missing_function()</script></body>"))  # fmt: skip
-    loaded = chromium.load(broken)
+    loaded = load(browser, broken)
     assert any("missing_function" in error for error in loaded.errors)
     assert offsite_requests(loaded) == ["http://127.0.0.1:9/x.png"]
     problems = figure_problems(loaded, ["Unique scene graphs over interactions"], [TAB_BLUE, TAB_ORANGE])
@@ -370,8 +244,8 @@ def test_the_browser_checks_fail_on_a_broken_page(comparison: Path, chromium: Ch
     blank_figures = tmp_path / "blank-figures.html"
     uri = "data:image/png;base64," + base64.b64encode(white.getvalue()).decode()
     blank_figures.write_text(re.sub(r'src="data:image/png;base64,[^"]+"', f'src="{uri}"', page))
-    problems = figure_problems(chromium.load(blank_figures), ["Unique scene graphs over interactions"], [TAB_BLUE])
+    problems = figure_problems(load(browser, blank_figures), ["Unique scene graphs over interactions"], [TAB_BLUE])
     assert any("is blank" in p for p in problems) and any("pixels of colour" in p for p in problems), problems
     blank = tmp_path / "blank.html"
     blank.write_text("<!DOCTYPE html><html><body></body></html>")
-    assert (np.asarray(chromium.load(blank).screenshot).min(axis=-1) < 200).mean() < 0.01
+    assert (np.asarray(load(browser, blank).screenshot).min(axis=-1) < 200).mean() < 0.01
