@@ -16,7 +16,15 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 app = typer.Typer(
     name="ive",
@@ -36,6 +44,18 @@ console = Console(stderr=True)
 def _fail(message: str) -> None:
     console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)  # one line, unwrapped
     raise typer.Exit(code=2)
+
+
+def _limits(max_calls: str | None, max_cost: float | None) -> dict[str, float]:
+    """The run limits the options set (``max_calls``, ``max_cost``), leaving out those not given."""
+    from ive.methods.loop import MAX_CALLS_LIMIT
+
+    limits: dict[str, float] = {}
+    if max_calls is not None:
+        limits["max_calls"] = _whole("max-calls", max_calls, 1, MAX_CALLS_LIMIT)
+    if max_cost is not None:
+        limits["max_cost"] = max_cost
+    return limits
 
 
 def _whole(name: str, text: str, low: int = 1, high: int = 1_000_000) -> int:
@@ -199,7 +219,7 @@ def explore(
     from ive.methods import DiskFullError, RunError, check_config, config_for, method_name
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
-    from ive.methods.loop import MAX_CALLS_LIMIT, unenforced_limits
+    from ive.methods.loop import unenforced_limits
     from ive.methods.run import check_models, check_out, resumed_config
     from ive.models.base import ModelError
     from ive.runs.config import ConfigError
@@ -207,9 +227,9 @@ def explore(
 
     target: Path | None = resume
     try:
-        limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, MAX_CALLS_LIMIT)}
-        limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
+        limits = _limits(max_calls, max_cost)
         if resume is not None:
+            target = resume
             if knobs:
                 raise ConfigError(
                     f"--resume continues a run with its own settings; drop {', '.join(map(_flag, knobs))}"
@@ -279,7 +299,8 @@ def explore(
         console.print(f"continue with: ive explore --resume {target}", highlight=False, soft_wrap=True)
         raise typer.Exit(code=1) from None
     except KeyboardInterrupt:
-        console.print(f"\ninterrupted; continue with: ive explore --resume {target}")
+        resumable = f"; continue with: ive explore --resume {target}" if target is not None else ""
+        console.print(f"\ninterrupted{resumable}")
         raise typer.Exit(code=130) from None
     _print_result(result, config)
 
@@ -657,8 +678,7 @@ def compare(
         except DownstreamError as error:
             _fail(f"--downstream: {error}")
     try:
-        limits = {"max_calls": None if max_calls is None else _whole("max-calls", max_calls, 1, 1_000_000_000)}
-        limits = {k: v for k, v in {**limits, "max_cost": max_cost}.items() if v is not None}
+        limits = _limits(max_calls, max_cost)
         method_list = parse_methods(methods)
         seed_spec = parse_seeds(seeds)
         _warn_unenforced(method_list, limits)
@@ -767,7 +787,7 @@ class _JobProgress:
             console=console,
             disable=not sys.stderr.isatty(),
         )
-        self.tasks: dict[tuple[str, int], int] = {}
+        self.tasks: dict[tuple[str, int], TaskID] = {}
 
     def __enter__(self):
         self.bar.start()

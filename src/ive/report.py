@@ -186,8 +186,8 @@ def thumbnail_uri(path: Path) -> str:
     """A camera frame for the timeline: small PNGs as they are, larger ones shrunk to a JPEG thumbnail."""
     if path.stat().st_size <= EMBED_AS_IS_BYTES:
         return data_uri(path)
-    with Image.open(path) as image:
-        image = image.convert("RGB")
+    with Image.open(path) as stored:
+        image = stored.convert("RGB")
         if image.width > THUMBNAIL_WIDTH:
             height = max(1, round(image.height * THUMBNAIL_WIDTH / image.width))
             image = image.resize((THUMBNAIL_WIDTH, height), Image.Resampling.LANCZOS)

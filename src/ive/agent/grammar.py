@@ -216,7 +216,7 @@ def _skill_rules(rules: _Rules, forms: Sequence[SkillForm], objects: Sequence[st
             elif arg != OBJECT:
                 word_rules.append(rules.add(f"skill{form_index}-arg{arg_index}", _alternatives(arg)))
         first_object = form.args.index(OBJECT) if OBJECT in form.args else None
-        subjects = range(len(objects)) if first_object is not None else [None]
+        subjects = range(len(objects)) if first_object is not None else [0]  # no object: one alternative
         for subject in subjects:
             parts, words = [], iter(word_rules)
             for arg_index, arg in enumerate(form.args):

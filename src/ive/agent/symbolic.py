@@ -41,7 +41,19 @@ from ive.perception.relations import (
 from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.scene.stacks import above, below, is_topmost, stack_height, top_of_stack
-from ive.tools import DEFAULT_TOOLS, DIRECTIONS, AtPoint, Beside, InPlace, Offset, OnTop, Skill, SkillOutcome, ToolBox
+from ive.tools import (
+    DEFAULT_TOOLS,
+    DIRECTIONS,
+    AtPoint,
+    Beside,
+    Effect,
+    InPlace,
+    Offset,
+    OnTop,
+    Skill,
+    SkillOutcome,
+    ToolBox,
+)
 from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
 
 MAX_STACK_HEIGHT = 3
@@ -178,7 +190,7 @@ class SkillEffectModel:
         edges = list(lifted.graph.edges) + self._new_edges(lifted, skill.obj, effect, centres)
         return replace(state, graph=graph.with_edges(edges), centres=centres)
 
-    def _landing(self, state: Imagined, skill: Skill, effect: OnTop) -> object:
+    def _landing(self, state: Imagined, skill: Skill, effect: OnTop) -> Effect:
         """A stacking effect as experience corrects it: where this object mostly ended when put on this surface
         (another object, or the table about there: into a ring, or slid off)."""
         surface = self._surface(state.graph, skill)
@@ -190,7 +202,7 @@ class SkillEffectModel:
             return effect
         if support is not None and support in state.graph.nodes and support != skill.obj:
             return OnTop(support)
-        return AtPoint(state.centres[surface]) if surface in state.centres else effect
+        return AtPoint(state.centres[surface]) if surface is not None and surface in state.centres else effect
 
     @staticmethod
     def _new_centre(state: Imagined, moved: str, effect: object) -> tuple[float, float] | None:

@@ -9,12 +9,13 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from .aggregate import METRICS, MethodSummary
 
-PALETTE = tuple(matplotlib.colormaps["tab10"].colors)
+PALETTE = tuple(to_rgb(colour) for colour in matplotlib.color_sequences["tab10"])
 """One colour per method, in the order the methods were named (the first, usually IVE, is tab:blue)."""
 
 

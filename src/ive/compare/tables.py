@@ -156,7 +156,7 @@ _BELOW_RANDOM = (
 
 def _headroom_cell(s: MethodSummary, random: MethodSummary | None, oracle: str, steps: int, notes: set[str]) -> str:
     baseline = random.oracles.get(oracle) if random is not None else None
-    if not baseline:
+    if random is None or not baseline:
         return "–"
     length = _equal_length(s, random, steps)
     if length is None:

@@ -93,7 +93,7 @@ class MapData:
             return cls(maps, data["before"], data["after"], data["chain_end"], data["actions"], data["picked"])
 
 
-def _chain_ends(chain_ids: Sequence[int]) -> np.ndarray:
+def _chain_ends(chain_ids: Sequence[int] | np.ndarray) -> np.ndarray:
     ids = np.asarray(chain_ids)
     ends = np.zeros(len(ids), dtype=np.int64)
     last = len(ids) - 1
@@ -129,7 +129,11 @@ def planner_demos(world: GroundTruth, layouts: Sequence[int], budget: int, grid:
     rng = np.random.default_rng([seed, 90210])
     planner = GroundTruthPlanner(world)
     maps: list[np.ndarray] = []
-    before, after, chains, actions, picked = [], [], [], [], []
+    before: list[int] = []
+    after: list[int] = []
+    chains: list[int] = []
+    actions: list[tuple[float, ...]] = []
+    picked: list[bool] = []
     chain = 0
     while len(actions) < budget:
         layout = int(layouts[chain % len(layouts)])
@@ -224,8 +228,10 @@ def train_diffusion(
         stage, {"policy": policy}, optimizer, dp.train_steps, loss_at, checkpoint, scheduler=scheduler, ema=ema,
         on_progress=on_progress,
     )  # fmt: skip
-    ema.module.train_scheduler, ema.module.sample_scheduler = policy.train_scheduler, policy.sample_scheduler
-    return ema.module.eval(), log
+    averaged = ema.module
+    assert isinstance(averaged, DiffusionPolicy)  # the EMA's copy of `policy`
+    averaged.train_scheduler, averaged.sample_scheduler = policy.train_scheduler, policy.sample_scheduler
+    return averaged.eval(), log
 
 
 # --- controllers ----------------------------------------------------------------------------------------------

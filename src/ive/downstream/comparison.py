@@ -10,18 +10,22 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import DownstreamError
 from .progress import OnStage, silent
+
+if TYPE_CHECKING:  # the protocol imports the learners; this module is imported without them
+    from .protocol import ProtocolConfig, ProtocolResult
 
 
 def compare_downstream(
     comparison: Path,
     out: Path | None = None,
     tasks: Sequence[str] = ("wm", "bc"),
-    config: object | None = None,
+    config: ProtocolConfig | None = None,
     on_progress: OnStage = silent,
-):
+) -> ProtocolResult:
     """The protocol on the finished runs of the comparison in `comparison` (a `ProtocolConfig`, default sizes);
     DownstreamError when the directory is not a comparison or holds no finished run."""
     from .protocol import ProtocolConfig, run_protocol

@@ -13,11 +13,14 @@ import importlib.util
 import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
 from ive.runs.config import ConfigError, check_count, check_number
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 LEARN_MODULES = ("torch", "diffusers", "pytorch_msssim")
 """What training needs (the `learn` extra); the LeRobot export needs only pyarrow (and av for --video)."""
@@ -215,7 +218,7 @@ class WMConfig:
 
 # --- saving and loading ----------------------------------------------------------------------------------
 
-C = TypeVar("C")
+C = TypeVar("C", bound="DataclassInstance")
 
 
 def config_dict(config: Any) -> dict[str, Any]:

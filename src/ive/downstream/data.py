@@ -397,7 +397,7 @@ def neutral_set(
             for step in range(steps_per_layout):
                 action = _neutral_action(env, ws, rng, stack_probability)
                 result = env.pick_place(action[:2], action[2:4], 0.0) if action is not None else None
-                if result is not None and result.picked is not None:
+                if action is not None and result is not None and result.picked is not None:
                     new_frame = np.array(env.observe().view(view).rgb)
                     before.append(frame)
                     after.append(new_frame)

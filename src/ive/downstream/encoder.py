@@ -95,21 +95,44 @@ class PatchDecoder(nn.Module):
 # --- DINOv2 -------------------------------------------------------------------------------------------------
 
 
+# The holders below exist so the parameters' names are Meta's checkpoint keys (``blocks.0.attn.qkv.weight``).
+
+
+class _Attention(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+
+class _LayerScale(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.gamma = nn.Parameter(torch.ones(dim))
+
+
+class _Mlp(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, 4 * dim)
+        self.fc2 = nn.Linear(4 * dim, dim)
+
+
+class _PatchEmbed(nn.Module):
+    def __init__(self, width: int, patch: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(3, width, patch, patch)
+
+
 class _Block(nn.Module):
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
-        self.attn = nn.Module()
-        self.attn.qkv = nn.Linear(dim, 3 * dim)
-        self.attn.proj = nn.Linear(dim, dim)
-        self.ls1 = nn.Module()
-        self.ls1.gamma = nn.Parameter(torch.ones(dim))
+        self.attn = _Attention(dim)
+        self.ls1 = _LayerScale(dim)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
-        self.mlp = nn.Module()
-        self.mlp.fc1 = nn.Linear(dim, 4 * dim)
-        self.mlp.fc2 = nn.Linear(4 * dim, dim)
-        self.ls2 = nn.Module()
-        self.ls2.gamma = nn.Parameter(torch.ones(dim))
+        self.mlp = _Mlp(dim)
+        self.ls2 = _LayerScale(dim)
         self.heads = heads
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -125,13 +148,14 @@ class DinoV2Encoder(nn.Module):
 
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
+    mean: torch.Tensor
+    std: torch.Tensor
 
     def __init__(self, width: int = 384, depth: int = 12, heads: int = 6, patch: int = 14, positions: int = 1370):
         super().__init__()
         self.token_dim = width
         self.patch = patch
-        self.patch_embed = nn.Module()
-        self.patch_embed.proj = nn.Conv2d(3, width, patch, patch)
+        self.patch_embed = _PatchEmbed(width, patch)
         self.cls_token = nn.Parameter(torch.zeros(1, 1, width))
         self.pos_embed = nn.Parameter(torch.zeros(1, positions, width))
         self.mask_token = nn.Parameter(torch.zeros(1, width))
@@ -399,9 +423,10 @@ def _train_codec(pool: TransitionSet, config: WMConfig, out: Path, spots: Action
     torch.manual_seed(seed)
     frames = distinct_frames(pool)
     images = to_tensor(frames)
+    encoder: nn.Module
     if enc.kind == "dinov2":
-        encoder: nn.Module = DinoV2Encoder.from_checkpoint(Path(enc.weights or ""))
-        token_dim = encoder.token_dim
+        dino = DinoV2Encoder.from_checkpoint(Path(enc.weights or ""))
+        encoder, token_dim = dino, dino.token_dim
     else:
         encoder, token_dim = PatchEncoder(enc.token_dim), enc.token_dim
     decoder = PatchDecoder(token_dim)
@@ -413,9 +438,10 @@ def _train_codec(pool: TransitionSet, config: WMConfig, out: Path, spots: Action
     phases = [("decoder", enc.steps, enc.batch_size, enc.learning_rate)] if enc.kind == "dinov2" else []
     if config.decoder_steps:
         phases.append(("decoder-only", config.decoder_steps, config.decoder_batch, config.decoder_lr))
-    tokens = _encode_images(encoder, images) if phases else None
-    for name, steps, batch, lr in phases:
-        logs[name] = _train_decoder(decoder, tokens, images, name, steps, batch, lr, seed, checkpoints, on_progress)
+    if phases:
+        tokens = _encode_images(encoder, images)
+        for name, steps, batch, lr in phases:
+            logs[name] = _train_decoder(decoder, tokens, images, name, steps, batch, lr, seed, checkpoints, on_progress)
     decoder.eval().requires_grad_(False)
     info = {
         "frames": len(frames), "layouts": int(len(np.unique(pool.layouts))),

@@ -486,7 +486,8 @@ def _png_bytes(run_dir: Path, key: tuple[str, int], view: str, frame: np.ndarray
 
 def _arrow_schema(features: dict[str, Any], pa: Any) -> Any:
     """The data files' schema, as `datasets` stores LeRobot's features (`get_hf_features_from_features`)."""
-    fields, hf = [], {}
+    fields: list[Any] = []
+    hf: dict[str, dict[str, Any]] = {}  # the Hugging Face features block
     for name, feature in features.items():
         dtype, shape = feature["dtype"], feature["shape"]
         if dtype == "video":
@@ -537,6 +538,7 @@ def _encode_video(frames: list[np.ndarray], path: Path, fps: int) -> dict[str, A
     options = {"g": "2", "crf": "30"}
     with av.open(str(path), "w") as container:
         stream = container.add_stream(codec, fps, options=options)
+        assert isinstance(stream, av.VideoStream)  # a video codec gives a video stream
         stream.pix_fmt = "yuv420p"
         stream.width, stream.height = width, height
         for frame in frames:

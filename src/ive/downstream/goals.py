@@ -66,6 +66,7 @@ def sample_spec(objects: Sequence[str], rng: np.random.Generator, kinds: Sequenc
     if len(objects) < need:
         raise DownstreamError(f"a {kind!r} goal needs {need} objects; the scene has {len(objects)}")
     a, b, c, *rest = [str(objects[i]) for i in rng.permutation(len(objects))[:need]] + [""] * (4 - need)
+    relations: tuple[tuple[str, str, str], ...]
     if kind == "beside":
         relations = ((a, BESIDE, b),)
     elif kind == "stack":
@@ -142,12 +143,9 @@ class GroundTruthPlanner:
             return None
         grip = seen.pick_point[:2]
         centre = _footprint_centre(poses[a])
-        if kind == ON:
-            target = _footprint_centre(poses[b])
-        else:
-            target = self._beside(a, b, poses, rng)
-            if target is None:
-                return None
+        target = _footprint_centre(poses[b]) if kind == ON else self._beside(a, b, poses, rng)
+        if target is None:
+            return None
         cup = cup_point(target, grip, centre, 0.0)
         return (float(grip[0]), float(grip[1]), float(cup[0]), float(cup[1]), 0.0)
 

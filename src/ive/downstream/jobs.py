@@ -345,11 +345,11 @@ def _policy(context: Context, job: Any, explorer: Any) -> dict[str, Any]:
     checkpoint = context.out / "checkpoints" / f"{job.key}.ckpt"
     info: dict[str, Any] = {"transitions": len(data), "moved": int(data.picked.sum())}
     if job.learner == "spatial":
-        policy, log = train_spatial(data, config, goal_conditioned, job.train_seed, checkpoint)
-        controller: Any = SpatialController(policy, grid, config.spatial.sample)
+        spatial, log = train_spatial(data, config, goal_conditioned, job.train_seed, checkpoint)
+        controller: Any = SpatialController(spatial, grid, config.spatial.sample)
     elif job.learner == "diffusion":
-        policy, log = train_diffusion(data, config, goal_conditioned, job.train_seed, checkpoint)
-        controller = DiffusionController(policy, grid)
+        diffusion, log = train_diffusion(data, config, goal_conditioned, job.train_seed, checkpoint)
+        controller = DiffusionController(diffusion, grid)
     else:
         log = None
         controller = Retrieval(data, grid, config.goal_horizon)

@@ -147,16 +147,21 @@ class ConditionalUnet1D(nn.Module):
         x = sample.transpose(1, 2)
         feature = torch.cat([self.step_encoder(step.expand(len(x))), cond], dim=-1)
         skips = []
-        for first, second, downsample in self.down:
+        for first, second, downsample in _levels(self.down):
             x = second(first(x, feature), feature)
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
             x = block(x, feature)
-        for first, second, upsample in self.up:
+        for first, second, upsample in _levels(self.up):
             x = torch.cat([x, skips.pop()], dim=1)
             x = upsample(second(first(x, feature), feature))
         return self.final(x).transpose(1, 2)
+
+
+def _levels(levels: nn.ModuleList) -> list[tuple[nn.Module, nn.Module, nn.Module]]:
+    """A UNet side's levels as (block, block, resampling) triples (nested ModuleLists keep the checkpoint's keys)."""
+    return [(level[0], level[1], level[2]) for level in levels if isinstance(level, nn.ModuleList)]
 
 
 # --- the policy -------------------------------------------------------------------------------------------------

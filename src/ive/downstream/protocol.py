@@ -373,8 +373,9 @@ def run_protocol(
     everyone = [*explorers, *controls]
     planned = plan_jobs(config, everyone, budget)
     clock = time.perf_counter()
+    failed: dict[str, str] = {}
     if report_only:
-        results, failed = job_code.finished_results(out, planned), {}
+        results = job_code.finished_results(out, planned)
     else:
         results, failed = run_jobs(context, planned, config.workers, on_progress)
     seconds["jobs"] = time.perf_counter() - clock

@@ -102,6 +102,9 @@ _CHANNELS = (64, 128, 256, 512, 512)
 class LPIPS(nn.Module):
     """LPIPS with a VGG16 backbone (torchvision's layout) and LPIPS v0.1's linear layers; lower is closer."""
 
+    shift: torch.Tensor
+    scale: torch.Tensor
+
     def __init__(self, vgg_weights: Path, linear_weights: Path | None = None) -> None:
         super().__init__()
         layers: list[nn.Module] = []
@@ -125,8 +128,7 @@ class LPIPS(nn.Module):
         try:
             self.features.load_state_dict(features)
             lins = _torch_load(linear)
-            for i, lin in enumerate(self.lins):
-                lin.weight.data.copy_(lins[f"lin{i}.model.1.weight"])
+            self.lins.load_state_dict({f"{i}.weight": lins[f"lin{i}.model.1.weight"] for i in range(len(_CHANNELS))})
         except (RuntimeError, KeyError) as error:
             raise DownstreamError(f"LPIPS weights do not fit a VGG16 and LPIPS v0.1's linear layers: {error}") from None
 

@@ -88,7 +88,7 @@ class SpatialActionPolicy(nn.Module):
     ) -> torch.Tensor:
         """Cross-entropy of the demonstrated pick pixel, plus that of the place pixel given the demonstrated pick."""
         x = self.inputs(current, goal)
-        size = x.shape[-2:]
+        size = (x.shape[-2], x.shape[-1])
         pick_logits = self.pick(x).flatten(1)
         place_logits = self.place(torch.cat([x, gaussian_at(pick, size)], dim=1)).flatten(1)
         width = size[1]
@@ -102,13 +102,13 @@ class SpatialActionPolicy(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(pick, place) pixels (N, 2) each: the most likely pixel, or a draw from the maps with a `generator`."""
         x = self.inputs(current, goal)
-        size = x.shape[-2:]
+        size = (x.shape[-2], x.shape[-1])
         pick = _choose(self.pick(x).flatten(1), size, generator)
         place = _choose(self.place(torch.cat([x, gaussian_at(pick, size)], dim=1)).flatten(1), size, generator)
         return pick, place
 
 
-def _choose(logits: torch.Tensor, size: torch.Size, generator: torch.Generator | None) -> torch.Tensor:
+def _choose(logits: torch.Tensor, size: tuple[int, int], generator: torch.Generator | None) -> torch.Tensor:
     if generator is None:
         flat = logits.argmax(dim=1)
     else:

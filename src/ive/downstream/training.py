@@ -93,6 +93,8 @@ def train(
     saved: dict[str, float] = {}
 
     def save(step: int) -> None:
+        elapsed = seconds + time.perf_counter() - clock
+        cpu_elapsed = cpu + time.process_time() - cpu_clock
         record = {
             "modules": {name: module.state_dict() for name, module in modules.items()},
             "optimizer": optimizer.state_dict(),
@@ -101,14 +103,14 @@ def train(
             "torch_rng": torch.get_rng_state(),
             "step": step,
             "losses": losses,
-            "seconds": seconds + time.perf_counter() - clock,
-            "cpu_seconds": cpu + time.process_time() - cpu_clock,
+            "seconds": elapsed,
+            "cpu_seconds": cpu_elapsed,
         }
         checkpoint.parent.mkdir(parents=True, exist_ok=True)
         temporary = checkpoint.with_name(checkpoint.name + ".partial")
         torch.save(record, temporary)
         temporary.replace(checkpoint)
-        saved.update(seconds=record["seconds"], cpu_seconds=record["cpu_seconds"])
+        saved.update(seconds=elapsed, cpu_seconds=cpu_elapsed)
 
     for module in modules.values():
         module.train()

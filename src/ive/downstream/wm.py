@@ -274,6 +274,8 @@ def train_world_model(
         on_progress=on_progress,
     )  # fmt: skip
     validation.at(config.predictor_steps, last=True)
+    if validation.best_step is None:  # cannot be: the last step was just validated
+        raise DownstreamError(f"{stage}: no validation was recorded")
     model.load_state_dict(validation.best_state)
     model.eval()
     best = validation.history[validation.best_step]
@@ -412,7 +414,7 @@ def _references(
         columns.setdefault("changed_fraction", []).append(mask.float().mean(dim=(1, 2)).numpy())
         _score(columns, "copy", first, target, mask, lpips)
         _score(columns, "ceiling", codec.decode(data.after[last[rows]]), target, mask, lpips)
-    references = {name: _mean(parts) for name, parts in columns.items()}
+    references: dict[str, Any] = {name: _mean(parts) for name, parts in columns.items()}
     if lpips is None:
         references.update(copy_lpips=NO_WEIGHTS, ceiling_lpips=NO_WEIGHTS)
     data.references[key] = references
@@ -439,15 +441,19 @@ def _mean(parts: list[np.ndarray]) -> float | None:
 
 
 def predict_frames(
-    predictor: nn.Module, codec: Codec, test: TransitionSet | EncodedSet, starts: Sequence[int], horizon: int
+    predictor: nn.Module,
+    codec: Codec,
+    test: TransitionSet | EncodedSet,
+    starts: Sequence[int] | np.ndarray,
+    horizon: int,
 ) -> np.ndarray:
     """The decoded open-loop predictions (N, H, W, 3) uint8 `horizon` steps on from the chains at `starts`."""
     data = codec.encode_set(test)
-    starts = np.asarray(starts, dtype=np.int64)
-    if not len(starts):
+    first = np.asarray(starts, dtype=np.int64)
+    if not len(first):
         return np.zeros((0, *data.source.before.shape[1:]), np.uint8)
-    steps = starts[:, None] + np.arange(horizon)
-    tokens = rollout(predictor, data.before[starts], data.actions[steps], data.spots[steps])
+    steps = first[:, None] + np.arange(horizon)
+    tokens = rollout(predictor, data.before[first], data.actions[steps], data.spots[steps])
     return to_frames(codec.decode(tokens))
 
 

@@ -153,10 +153,13 @@ def oracle_metrics(
 
 
 def _interactions(steps: Sequence[StepRecord], graphs: dict[tuple[int, int], SceneGraph]) -> list[Step]:
-    interactions, previous = [], None
+    interactions: list[Step] = []
+    previous: StepRecord | None = None
     for step in steps:
-        before = graphs[(step.episode, -1)] if previous is None or previous.episode != step.episode else None
-        before = before if before is not None else graphs[(previous.episode, previous.step)]
+        if previous is None or previous.episode != step.episode:
+            before = graphs[(step.episode, -1)]
+        else:
+            before = graphs[(previous.episode, previous.step)]
         interactions.append(Step(before, step.action_key, graphs[(step.episode, step.step)], step.episode))
         previous = step
     return interactions

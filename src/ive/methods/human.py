@@ -383,9 +383,9 @@ def objectives_for(objects: Sequence[str], seed: int) -> tuple[Objective, ...]:
         cells = tuple(f"{row}{c}" for c in range(1, GRID_COLUMNS + 1))
         found.append(Objective("region", f"Put the {a} in row {row} (cells {row}1-{row}{GRID_COLUMNS})", (), a, cells))
         (b,) = _draw(rng, names, 1)
-        r = int(rng.integers(len(GRID_ROWS) - 1))
-        c = int(rng.integers(1, GRID_COLUMNS))
-        block = tuple(f"{GRID_ROWS[i]}{j}" for i in (r, r + 1) for j in (c, c + 1))
+        top = int(rng.integers(len(GRID_ROWS) - 1))
+        left = int(rng.integers(1, GRID_COLUMNS))
+        block = tuple(f"{GRID_ROWS[i]}{j}" for i in (top, top + 1) for j in (left, left + 1))
         found.append(Objective("region", f"Put the {b} in one of the cells {', '.join(block)}", (), b, block))
     return tuple(found)
 

@@ -198,7 +198,7 @@ class PlayApp:
         agent = self.reader.config.agent
         self.human = agent if isinstance(agent, HumanAgent) else None
         self.study = session is not None and self.human is not None and self.human.shown == "study"
-        self.shows_graph = not self.study or PROTOCOLS[self.human.mode].perceived_graph
+        self.shows_graph = self.human is None or not self.study or PROTOCOLS[self.human.mode].perceived_graph
         self.view_size = self.human.image_size if self.human is not None else VIEW_SIZE
         self._pngs: OrderedDict[tuple[str, str], bytes] = OrderedDict()
         self._pngs_lock = threading.Lock()
@@ -213,7 +213,8 @@ class PlayApp:
         observation = self._live_observation() or self.renderer.observation()
         objects = list(observation.objects) if observation is not None else self._objects_from_store()
         registry = self._vocabulary(agent, mode)
-        objectives = objectives_for(objects, agent.objectives_seed) if mode == "expert" else ()
+        expert = isinstance(agent, HumanAgent) and agent.mode == "expert"
+        objectives = objectives_for(objects, agent.objectives_seed) if isinstance(agent, HumanAgent) and expert else ()
         views = {}
         if observation is not None:
             views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
@@ -301,13 +302,13 @@ class PlayApp:
         return record
 
     def objectives(self, index: int) -> list[dict[str, Any]]:
-        if not self.info["objectives"]:
+        if not self.info["objectives"] or self.human is None:
             return []
         live = self.live_state()
         position = self.reader.position(index)
         if live is not None and (position is None or index == len(self.reader.positions) - 1):
             return [s.to_dict() for s in live.objectives]
-        objectives = objectives_for(self.info["objects"], self.reader.config.agent.objectives_seed)
+        objectives = objectives_for(self.info["objects"], self.human.objectives_seed)
         if position is None or position.cycle is None:
             return objective_statuses(objectives, {})
         return objective_statuses(objectives, self.reader.cycle_record(position.cycle))
@@ -367,7 +368,7 @@ class PlayApp:
 
 def _form(spec) -> dict[str, Any]:
     """A tool's call form for the page's completion: its verb and each parameter's kind and choices."""
-    params = []
+    params: list[dict[str, Any]] = []
     for param in spec.params:
         if isinstance(param, ObjectParam):
             params.append({"name": param.name, "kind": "object"})
@@ -462,8 +463,15 @@ def _finite_float(text: str) -> float:
     return value
 
 
-async def _refused(request: Request, refused: Refused) -> Response:
+async def _refused(request: Request, refused: Exception) -> Response:
+    if not isinstance(refused, Refused):  # Starlette calls this handler for Refused only
+        raise refused
     return _error(refused.status, refused.message)
+
+
+def _number(value: object) -> float | None:
+    """A JSON number as a float (None for anything else, booleans included)."""
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) else None
 
 
 def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
@@ -535,19 +543,20 @@ def create_app(run_dir: Path, session: PlaySession | None = None) -> Starlette:
         body = await _body(request)
         observation = play._live_observation()
         view = body.get("view", "top")
-        x, y = body.get("x"), body.get("y")
+        x, y = _number(body.get("x")), _number(body.get("y"))
         if not isinstance(view, str) or observation is None or view not in observation.views:
             return _error(404, f"no live view {view!r} to locate a click in")
-        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in (x, y)):
+        if x is None or y is None:
             return _error(400, "expected the click's image point as numbers 'x' and 'y'")
         height, width = observation.view(view).shape
         if not (0 <= x <= width and 0 <= y <= height):
             return _error(400, f"expected the click's image point inside the {width}x{height} view, got ({x:g}, {y:g})")
         try:
-            found = locate(observation, view, float(x), float(y), play.workspace)
+            found = locate(observation, view, x, y, play.workspace)
         except ValueError as error:
             return _error(400, str(error))
-        return JSONResponse({**found, "hand": list(hand_point(*found["xy"], play.workspace))})
+        ground_x, ground_y = found["xy"]
+        return JSONResponse({**found, "hand": list(hand_point(ground_x, ground_y, play.workspace))})
 
     async def finish(request: Request) -> Response:
         if play.session is None:

@@ -92,6 +92,7 @@ def make_intrinsic(obs_shape: tuple[int, int, int], capacity: int, settings: RLS
 class _SAC(SAC):
     """SB3 SAC that times its gradient steps and calls hooks at the points where its state is consistent."""
 
+    replay_buffer: IntrinsicReplayBuffer  # replay_buffer_class below
     before_collect: Callable[[], None] | None = None
     after_store: Callable[[list[dict[str, Any]]], None] | None = None
     train_seconds: float = 0.0
@@ -189,6 +190,7 @@ class RLSession:
 
     def _new_model(self) -> _SAC:
         s = self.settings
+        assert s.learning_starts is not None  # RLSettings.for_config resolved it
         model = _SAC(
             "CnnPolicy",
             self.venv,
@@ -287,8 +289,10 @@ class RLSession:
         layout = None
         for step in lost:
             action = step.outcome.get("action")
-            same_episode = previous is not None and previous.episode == step.episode
-            before = previous.poses if same_episode else episodes[step.episode].poses
+            if previous is not None and previous.episode == step.episode:
+                before = previous.poses
+            else:
+                before = episodes[step.episode].poses
             if step.episode != layout:  # the episode's objects (random scenes differ)
                 obs = self._view(before, layout_seed=episodes[step.episode].seed)
                 layout = step.episode
@@ -334,8 +338,9 @@ class RLSession:
             return
         start = time.perf_counter()
         try:
-            self.model._last_obs = self.venv.reset()  # our reset: a new episode, or the world put back
-            self.model.learn(total_timesteps=remaining, reset_num_timesteps=False, log_interval=None)
+            self.model._last_obs = self.venv.reset()  # type: ignore[assignment]  # our reset, as SB3's own learn()
+            # log_interval None: SB3's loop checks for it and never dumps logs (its annotation says int)
+            self.model.learn(total_timesteps=remaining, reset_num_timesteps=False, log_interval=None)  # type: ignore[arg-type]
         finally:
             self._seconds["wall"] += time.perf_counter() - start
         self._checkpoint()

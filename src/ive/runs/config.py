@@ -249,8 +249,17 @@ class ExploreConfig:
 
 _FLAT_WORLD = {"preset": "preset", "n_objects": "n_objects", "oracle_level": "oracle"}
 _FLAT_RUN = ("seed", "steps", "episode_length", "save_frames")
-_FLAT_LOOP = ("explorer", "model", "max_skills", "lookahead", "history", "tau", "max_replans")
-_FLAT_LOOP += ("use_memory", "use_verifier")
+_FLAT_LOOP = (
+    "explorer",
+    "model",
+    "max_skills",
+    "lookahead",
+    "history",
+    "tau",
+    "max_replans",
+    "use_memory",
+    "use_verifier",
+)
 
 
 def from_flat(record: dict[str, Any]) -> dict[str, Any]:

@@ -407,8 +407,12 @@ class RunStore:
         return Snapshot(step, bytes(world) if world is not None else None, json.loads(agent))
 
     def episodes(self) -> list[EpisodeRecord]:
-        rows = self._db.execute("SELECT * FROM episodes ORDER BY episode").fetchall()
-        return [EpisodeRecord(*row[:5], _poses_from_json(row[5])) for row in rows]
+        columns = "episode, seed, first_step, agent_graph, eval_graph, poses"
+        rows = self._db.execute(f"SELECT {columns} FROM episodes ORDER BY episode").fetchall()
+        return [
+            EpisodeRecord(episode, seed, first_step, agent_graph, eval_graph, _poses_from_json(poses))
+            for episode, seed, first_step, agent_graph, eval_graph, poses in rows
+        ]
 
     def cycles(self) -> Iterator[CycleRecord]:
         for cycle, first_step, record in self._db.execute("SELECT * FROM cycles ORDER BY cycle").fetchall():

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -111,7 +111,7 @@ def metrics_of(
     if not interactions:
         raise ValueError("the run has no interactions yet: nothing to summarise")
     summary = summarize(interactions).to_dict()
-    seen: set[SceneGraph] = set()
+    seen: set[Hashable] = set()  # the metrics' states: evaluation graphs
     started: set[int] = set()
     new = 0  # interactions that led to a graph never visited before (episode starts count as visited)
     for interaction in interactions:

@@ -137,17 +137,15 @@ class Memory:
             for graph in graphs:
                 self._add(graph, step)
             return
+        store = self._store
         try:
-            with self._store.batch():
+            with store.batch():
                 for graph in graphs:
                     self._add(graph, step)
         except BaseException:
-            self._reload()  # the file rolled back; make the index agree with it again
+            self._clear(self._index.relations)  # the file rolled back; make the index agree with it again
+            self._load(store)
             raise
-
-    def _reload(self) -> None:
-        self._clear(self._index.relations)
-        self._load(self._store)
 
     def _add(self, graph: SceneGraph, step: int | None) -> int:
         encoded = self._index.encode(graph.nodes, graph.edges, grow=True)
@@ -301,8 +299,8 @@ def _nearest_first(rows: np.ndarray, distance: np.ndarray, limit: int | None) ->
     return rows[np.argsort(distance, kind="stable")]
 
 
-def _widen(first: np.int64, last: np.int64, step: int | None) -> tuple[int, int]:
-    first, last = int(first), int(last)
+def _widen(first_seen: np.int64, last_seen: np.int64, step: int | None) -> tuple[int, int]:
+    first, last = int(first_seen), int(last_seen)
     if step is None:
         return first, last
     return (step if first == _NO_STEP else min(first, step)), max(last, step)

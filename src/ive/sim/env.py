@@ -529,9 +529,9 @@ class TabletopEnv:
         return PickPlaceResult(names[index], pick, place, rest, tuple(left), tuple(toppled), tuple(moved), rotation)
 
 
-def _vector(name: str, what: str, values: object, size: int) -> tuple[float, ...]:
+def _vector(name: str, what: str, values: Any, size: int) -> tuple[float, ...]:
     try:
-        vector = tuple(float(v) for v in values)  # type: ignore[union-attr]
+        vector = tuple(float(v) for v in values)
     except (TypeError, ValueError):
         vector = ()
     if len(vector) != size or not all(math.isfinite(v) for v in vector):

@@ -143,7 +143,8 @@ class LoopSession:
         if snapshot is not None and snapshot.step != last.step:
             snapshot = None
         episode = (done - 1) // self.config.episode_length
-        if not put_world_back(self.world, self.config.seed, episode, last.poses, snapshot and snapshot.world):
+        exact_state = snapshot.world if snapshot is not None else None
+        if not put_world_back(self.world, self.config.seed, episode, last.poses, exact_state):
             self._inexact(done, "from the recorded poses: no exact state of the world was saved")
         if last.agent_graph:  # the graph the agent carried into its next cycle, and the view of the world now
             self.loop.carry_scene(self._graph(last.agent_graph))  # the view now, as a model is shown it

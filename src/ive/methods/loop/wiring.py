@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 from ive.agent.baselines import RandomExplorer, RuleExplorer
 from ive.agent.loop import ExplorationLoop, LoopConfig
@@ -180,6 +180,12 @@ class PaperGraphs:
         )
         return self.verifier.verify(replace(context, current=paper_graph(context.current), proposal=proposal,
                                             transitions=transitions))  # fmt: skip
+
+
+@overload
+def paper_graph(graph: SceneGraph) -> SceneGraph: ...
+@overload
+def paper_graph(graph: None) -> None: ...
 
 
 def paper_graph(graph: SceneGraph | None) -> SceneGraph | None:
