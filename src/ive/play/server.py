@@ -61,6 +61,7 @@ from ive.methods.human import (
     VIEW_SIZE,
     HumanAgent,
     HumanState,
+    Objective,
     hand_point,
     hand_tools,
     objective_statuses,
@@ -213,8 +214,9 @@ class PlayApp:
         observation = self._live_observation() or self.renderer.observation()
         objects = list(observation.objects) if observation is not None else self._objects_from_store()
         registry = self._vocabulary(agent, mode)
-        expert = isinstance(agent, HumanAgent) and agent.mode == "expert"
-        objectives = objectives_for(objects, agent.objectives_seed) if isinstance(agent, HumanAgent) and expert else ()
+        objectives: tuple[Objective, ...] = ()
+        if isinstance(agent, HumanAgent) and mode == "expert":
+            objectives = objectives_for(objects, agent.objectives_seed)
         views = {}
         if observation is not None:
             views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
