@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from ive.cli import app
@@ -14,6 +15,7 @@ from ive.runs.store import RunStore
 runner = CliRunner()
 
 
+@pytest.mark.slow
 def test_compare_then_report_from_the_command_line(tmp_path: Path):
     out = tmp_path / "cmp"
     args = ["compare", "--methods", "ive,random", "--seeds", "1", "--steps", "3", "--workers", "0", "--out", str(out)]

@@ -79,6 +79,7 @@ def comparison(tmp_path_factory):
     return out, result, updates, time.perf_counter() - start
 
 
+@pytest.mark.slow
 def test_every_method_and_seed_runs_into_its_own_directory(comparison):
     out, result, updates, _ = comparison
     assert [(j.method, j.seed, j.status) for j in result.jobs] == [
@@ -100,6 +101,7 @@ def test_every_method_and_seed_runs_into_its_own_directory(comparison):
     assert max(u.step for u in running) == STEPS  # per-interaction progress crosses the process boundary
 
 
+@pytest.mark.slow
 def test_the_table_gives_mean_and_sd_over_seeds_and_ratios_to_the_random_selector(comparison):
     out, result, _, _ = comparison
     rows = {row["method"]: row for row in csv.DictReader((out / "table.csv").open())}
@@ -124,6 +126,7 @@ def test_the_table_gives_mean_and_sd_over_seeds_and_ratios_to_the_random_selecto
     assert result.table_md == out / "table.md" and not result.failed
 
 
+@pytest.mark.slow
 def test_every_run_is_evaluated_under_every_oracle_and_the_table_says_so(comparison):
     out, result, _, _ = comparison
     from ive.sim.oracle import ORACLES
@@ -141,6 +144,7 @@ def test_every_run_is_evaluated_under_every_oracle_and_the_table_says_so(compari
     assert sampled["states"] == 2 and set(sampled["by_oracle"]) == set(ORACLES)
 
 
+@pytest.mark.slow
 def test_the_table_cells_are_the_same_in_markdown_and_html(comparison):
     out, result, _, _ = comparison
     summary = {s.method: s for s in result.summaries}["ive"]
@@ -161,6 +165,7 @@ def test_the_table_cells_are_the_same_in_markdown_and_html(comparison):
             assert f" {cell} |" in markdown and f">{html.escape(cell)}</td>" in page
 
 
+@pytest.mark.slow
 def test_figures_are_written_as_png_and_svg_with_one_colour_per_method(comparison):
     out, result, _, _ = comparison
     for stem in ("growth", "entropy", "bars"):
@@ -198,6 +203,7 @@ DRAW_IN_A_NOTEBOOK = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_importing_ive_and_drawing_leave_a_notebooks_matplotlib_backend_alone(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "MPLBACKEND"}
     done = subprocess.run(
@@ -209,6 +215,7 @@ def test_importing_ive_and_drawing_leave_a_notebooks_matplotlib_backend_alone(tm
     assert {path.name for path in tmp_path.iterdir()} == {"run-growth.png", *figures}
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_the_finished_jobs(comparison):
     out, first, _, first_seconds = comparison
     stores = {p: p.stat().st_mtime_ns for p in out.glob("*/seed*/run.sqlite")}
@@ -224,6 +231,7 @@ def test_a_rerun_skips_the_finished_jobs(comparison):
     assert again.summaries == first.summaries
 
 
+@pytest.mark.slow
 def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
     out, *_ = comparison
     looked: list[Path] = []
@@ -239,12 +247,14 @@ def test_a_rerun_looks_at_each_run_directory_once(comparison, monkeypatch):
     assert sorted(looked) == sorted(out / method / f"seed{seed}" for method in METHODS for seed in (0, 1))
 
 
+@pytest.mark.slow
 def test_a_run_of_another_configuration_is_never_overwritten(comparison):
     out, *_ = comparison
     with pytest.raises(CompareError, match="steps=4"):
         compare(METHODS, 2, STEPS + 1, "vima5", out, workers=0, empowerment_states=2)
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
     out = tmp_path / "cmp"
     compare(["random"], [0], 3, "vima5", out, workers=0, empowerment_states=2)
@@ -265,6 +275,7 @@ def test_an_interrupted_run_is_resumed_and_the_rest_skipped(tmp_path):
         assert [s.step for s in store.steps()] == [0, 1, 2]
 
 
+@pytest.mark.slow
 def test_a_failed_job_is_recorded_and_the_others_still_finish(tmp_path):
     out = tmp_path / "cmp"
     missing = tmp_path / "no-such-recording"

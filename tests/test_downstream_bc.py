@@ -57,6 +57,7 @@ def test_a_translation_moves_the_maps_and_their_points_alike():
     assert moved.shape == maps.shape
 
 
+@pytest.mark.slow
 def test_spatial_action_maps_reproduce_the_pick_and_place_each_goal_asks_for():
     """Two scenes, two goals: the object at A must go to B in one, at C to D in the other. The argmax pixels must
     be the demonstrated ones (the goal is read, not the average taken)."""

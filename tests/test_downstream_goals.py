@@ -77,6 +77,7 @@ def test_every_goal_is_reached_by_the_ground_truth_planner_and_holds_its_spec(wo
     assert all(r.success for r in replay)  # the oracle-replay upper bound: the planner reaches every goal
 
 
+@pytest.mark.slow
 def test_chance_picks_objects_and_rarely_reaches_a_goal(world, goals):
     rollouts = evaluate(ChancePolicy(), world, goals, trials=3, seed=0)
     assert len(rollouts) == 30

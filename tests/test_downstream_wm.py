@@ -203,6 +203,7 @@ def trained_toy(tmp_path_factory):
     return codec, model, info
 
 
+@pytest.mark.slow
 def test_a_model_that_uses_its_actions_beats_copying_and_the_shuffled_action_control(trained_toy):
     codec, model, _ = trained_toy
     scores = evaluate_world_model(model, codec, block_world(10, 4, seed=2), toy_config(), horizons=(1, 2), seed=0)
@@ -218,6 +219,7 @@ def test_a_model_that_uses_its_actions_beats_copying_and_the_shuffled_action_con
     json.dumps(scores)  # plain data
 
 
+@pytest.mark.slow
 def test_a_rollout_feeds_the_predictions_back_and_one_step_is_the_predictor(trained_toy):
     codec, model, _ = trained_toy
     test = codec.encode_set(block_world(4, 3, seed=3))
@@ -239,6 +241,7 @@ def test_a_rollout_feeds_the_predictions_back_and_one_step_is_the_predictor(trai
     assert codec.encode_set(test.source) is test  # each set is encoded once
 
 
+@pytest.mark.slow
 def test_the_checkpoint_kept_is_the_step_of_lowest_validation_loss(trained_toy, tmp_path):
     codec, model, info = trained_toy
     steps = [step for step, _ in info["validation"]]

@@ -31,6 +31,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     return made
 
 
+@pytest.mark.slow
 def test_recomputing_under_an_oracle_gives_what_a_run_recorded_with_it(runs):
     coarse, fine = (LoggedRun.read(runs[name]) for name in ("coarse", "fine"))
     assert [s.skill for s in coarse.steps] == [s.skill for s in fine.steps]
@@ -43,6 +44,7 @@ def test_recomputing_under_an_oracle_gives_what_a_run_recorded_with_it(runs):
     assert again["coarse"]["growth_curve"] == own["growth_curve"]
 
 
+@pytest.mark.slow
 def test_runs_evaluate_writes_every_oracle_into_metrics_json(runs):
     result = runner.invoke(app, ["runs", "evaluate", str(runs["coarse"]), "--empowerment-states", "2",
                                  "--empowerment-skills", "3"])  # fmt: skip
@@ -121,6 +123,7 @@ def test_sampled_empowerment_is_zero_where_nothing_can_move(tmp_path):
     assert result == {"states": 3, "skills_per_state": 8, "by_oracle": {"coarse": 0.0}}
 
 
+@pytest.mark.slow
 def test_sampled_empowerment_in_the_simulator_is_seeded_and_bounded(runs):
     run = LoggedRun.read(runs["coarse"])
     first = sampled_empowerment(run, states=2, skills=4, oracles=["coarse", "fine"])

@@ -94,6 +94,7 @@ def test_runs_steps_prints_one_json_line_per_interaction(short_run: Path):
     assert len(pose["position"]) == 3 and len(pose["orientation"]) == 4 and len(pose["extent"]) == 3
 
 
+@pytest.mark.slow
 def test_resume_after_kill_minus_nine_loses_and_duplicates_nothing(tmp_path: Path):
     out = tmp_path / "killed"
     total = 120  # seconds of work: a busy test process cannot miss the whole run between two polls

@@ -75,6 +75,7 @@ def test_without_an_image_size_the_model_sees_the_simulators_views_and_the_enlar
     assert np.array_equal(images["grid"], grid_overlay(vima5.observe().top, scale=4))  # as before --image-size
 
 
+@pytest.mark.slow
 def test_the_request_over_http_carries_views_of_the_asked_size(fake_server, tmp_path):
     fake_server.script(default=EXPLORER_REPLY)
     config = config_for(
@@ -153,6 +154,7 @@ def label_height(image: np.ndarray) -> int:
     return int(rows.max() - rows.min() + 1)
 
 
+@pytest.mark.slow
 def test_the_grid_overlay_scales_with_the_image_it_is_drawn_over(vima5):
     vima5.reset(0)
     sizes = {}
@@ -290,6 +292,7 @@ class Interrupted(Exception):
 
 
 @pytest.mark.parametrize("cut_at", [1, 2])  # mid-plan, and after the first plan's two skills
+@pytest.mark.slow
 def test_a_resumed_run_shows_the_model_the_same_larger_views(fake_server, tmp_path, cut_at):
     from ive.methods import explore, resume
     from ive.runs.store import RunStore

@@ -48,6 +48,7 @@ D = _g("a b")
     st.lists(scene_graphs(names=POOL + ["never stored"], max_nodes=6), min_size=1, max_size=4),
     st.integers(0, 8),
 )
+@pytest.mark.slow
 def test_memory_distances_equal_edit_distance_on_random_memories(graphs, queries, tau):
     memory = Memory()
     for i, graph in enumerate(graphs):

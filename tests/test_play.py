@@ -251,6 +251,7 @@ def test_pauses_and_resumes_are_recorded_and_the_clock_goes_on(tmp_path: Path):
     assert record["active_s"] >= log[2]["active_s"] and record["participant"] == ""
 
 
+@pytest.mark.slow
 def test_the_time_limit_ends_the_session_as_finished(tmp_path: Path):
     out = tmp_path / "run"
     session = start(out, time_limit=0.02)  # 1.2 s of play
@@ -278,6 +279,7 @@ def test_a_consent_line_must_be_agreed_to_before_the_first_move(tmp_path: Path):
     assert config["agent"]["consent"].startswith("I agree") and config["agent"]["shown"] == "study"
 
 
+@pytest.mark.slow
 def test_a_study_session_sends_nothing_an_evaluation_oracle_computes(tmp_path: Path):
     from starlette.testclient import TestClient
 
@@ -415,6 +417,7 @@ def test_a_paused_session_resumes_with_the_world_as_it_was_left(tmp_path: Path):
     assert [e.first_step for e in episodes] == [0, 3]
 
 
+@pytest.mark.slow
 def test_a_killed_server_loses_nothing_and_play_resume_continues(tmp_path: Path):
     out = tmp_path / "run"
     process = subprocess.Popen(
@@ -448,6 +451,7 @@ app()
 """
 
 
+@pytest.mark.slow
 def test_ive_play_prints_its_address_and_pauses_on_ctrl_c(tmp_path: Path):
     out = tmp_path / "run"
     process = subprocess.Popen(
@@ -471,6 +475,7 @@ def test_ive_play_prints_its_address_and_pauses_on_ctrl_c(tmp_path: Path):
     assert bad.returncode == 2 and "--mode must be one of novice, expert, hand" in " ".join(bad.stderr.split())
 
 
+@pytest.mark.slow
 def test_a_busy_port_creates_nothing_so_a_retry_with_port_0_starts(tmp_path: Path):
     from typer.testing import CliRunner
 
@@ -527,6 +532,7 @@ def post(url: str, body: object, raw: bytes | None = None) -> dict:
         return {"status": error.code, **json.loads(error.read())}
 
 
+@pytest.mark.slow
 def test_the_endpoints_answer_bad_requests_and_never_crash(tmp_path: Path):
     out = tmp_path / "run"
     with start(out) as session, PlayServer(create_app(out, session)) as server:
@@ -559,6 +565,7 @@ def test_the_endpoints_answer_bad_requests_and_never_crash(tmp_path: Path):
     assert attempts[1]["think_s"] == 0.9 and attempts[1]["cycle"] is None and attempts[1]["steps"] == []
 
 
+@pytest.mark.slow
 def test_view_is_read_only_and_follows_a_run_still_being_written(tmp_path: Path):
     out = tmp_path / "run"
     begun = threading.Event()

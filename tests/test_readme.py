@@ -24,6 +24,7 @@ def test_the_readme_marks_its_runnable_examples():
 
 
 @pytest.mark.parametrize("name", sorted(examples()))
+@pytest.mark.slow
 def test_a_readme_example_runs_as_written(name: str, tmp_path: Path) -> None:
     result = subprocess.run(
         [sys.executable, "-c", examples()[name]], cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False

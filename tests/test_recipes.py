@@ -79,6 +79,7 @@ ONLY_SHIFT = "arrange,shift"  # beside arrange (the loop's fallback), so that ev
 
 
 @pytest.mark.parametrize("agent", ["ive", "random", "rule", "no-memory", "no-verifier"])
+@pytest.mark.slow
 def test_a_tool_of_ones_own_reaches_a_run_with_every_offline_agent(plugins: Path, tmp_path: Path, agent: str) -> None:
     out = tmp_path / agent
     ok(
@@ -107,6 +108,7 @@ def test_a_tool_of_ones_own_reaches_a_run_with_every_offline_agent(plugins: Path
         assert shifted, f"{agent} never used the new tool: {skills_of(out)}"
 
 
+@pytest.mark.slow
 def test_a_run_with_a_tool_of_ones_own_resumes_with_it_and_says_so_without_it(plugins: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     interrupt = (
@@ -183,6 +185,7 @@ def text_of(body: dict) -> str:
     return first if isinstance(first, str) else " ".join(p.get("text", "") for p in first if p["type"] == "text")
 
 
+@pytest.mark.slow
 def test_an_openai_compatible_server_is_one_registered_line(plugins: Path, tmp_path: Path) -> None:
     with FakeOpenAIServer(lambda body: paper_reply(text_of(body))) as server:
         ok(
@@ -242,6 +245,7 @@ class _PlainHandler(BaseHTTPRequestHandler):
         pass
 
 
+@pytest.mark.slow
 def test_a_server_of_ones_own_is_a_short_class_recorded_and_replayed_like_any(plugins: Path, tmp_path: Path) -> None:
     live, replayed = tmp_path / "live", tmp_path / "replayed"
     with PlainServer() as server:
@@ -283,6 +287,7 @@ def test_a_server_of_ones_own_is_a_short_class_recorded_and_replayed_like_any(pl
 # --- a robot or simulator ----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_world_of_ones_own_passes_check_robot_and_is_explored_by_name(plugins: Path, tmp_path: Path) -> None:
     check = (
         "from my_worlds import noisy_tabletop\nfrom ive.runs import WorldConfig\nfrom ive.testing import check_robot\n"
@@ -302,6 +307,7 @@ def test_a_world_of_ones_own_passes_check_robot_and_is_explored_by_name(plugins:
     assert "Traceback" not in unknown.stdout + unknown.stderr
 
 
+@pytest.mark.slow
 def test_a_wrapped_world_resumes_exactly_as_its_uninterrupted_run(plugins: Path, tmp_path: Path) -> None:
     """`WorldWrapper` forwards the tabletop's exact state, so a run interrupted twice (mid-episode) and resumed
     records what the uninterrupted run records, interaction for interaction, poses bit for bit."""
@@ -345,6 +351,7 @@ def test_a_wrapped_world_resumes_exactly_as_its_uninterrupted_run(plugins: Path,
 # --- a method ----------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_method_of_ones_own_explores_resumes_and_is_compared(plugins: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     interrupt = (
@@ -390,6 +397,7 @@ def test_a_method_of_ones_own_explores_resumes_and_is_compared(plugins: Path, tm
     assert re.search(r"^\|\s*stacker\s*\|", table, flags=re.MULTILINE), table
 
 
+@pytest.mark.slow
 def test_a_methods_own_typed_knob_is_a_flag_of_explore_and_compare(plugins: Path, tmp_path: Path) -> None:
     helped = " ".join(re.sub("[│╭╮╰╯─]", " ", ok(run(plugins, "my_stacker", "explore", "--help")).stdout).split())
     assert "--max-height INTEGER the most objects a stack it builds may hold, 1 (it builds none) to 5." in helped

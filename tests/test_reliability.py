@@ -84,6 +84,7 @@ FAILING_SERVERS = [
 
 
 @pytest.mark.parametrize(("reply", "error", "modules"), FAILING_SERVERS)
+@pytest.mark.slow
 def test_a_model_that_never_answers_usably_stops_the_run_naming_module_backend_and_error(
     tmp_path: Path, reply, error, modules
 ):
@@ -146,6 +147,7 @@ def test_a_reply_naming_ghost_objects_stops_the_run_naming_the_explorer(tmp_path
     assert all(not c.error for c in run["calls"] if c.module == "describer")
 
 
+@pytest.mark.slow
 def test_retries_and_retry_after_are_honoured_and_the_run_goes_on(tmp_path: Path):
     """429 with Retry-After once per request, then an answer: --retries 1 absorbs it and the run finishes."""
     answered: dict[str, int] = {}
@@ -378,6 +380,7 @@ def test_a_new_run_cannot_start_in_a_directory_another_process_holds(tmp_path: P
 # --- 6. the model client --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_timeout_and_retries_reach_the_backend(tmp_path: Path):
     out = tmp_path / "run"
     with FakeOpenAIServer(default=Reply.error(503)) as server:

@@ -193,6 +193,7 @@ def test_a_plugin_tool_whose_factory_raises_is_refused_before_anything_is_create
     assert "Traceback" not in result.stderr and not out.exists()  # nothing created: a rerun is not refused
 
 
+@pytest.mark.slow
 def test_a_plugin_that_raises_keyboard_interrupt_on_import_is_a_broken_plugin_not_a_traceback(tmp_path: Path):
     (tmp_path / "interrupting.py").write_text("raise KeyboardInterrupt\n")
     env = {**os.environ, "PYTHONPATH": str(tmp_path), "IVE_PLUGINS": "interrupting", "COLUMNS": "200"}

@@ -38,6 +38,7 @@ def comparison(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_a_comparison_report_is_one_self_contained_file(comparison: Path):
     page = (comparison / REPORT_FILE).read_text()
     assert_self_contained(page)
@@ -49,6 +50,7 @@ def test_a_comparison_report_is_one_self_contained_file(comparison: Path):
             assert (comparison / method / f"seed{seed}" / REPORT_FILE).is_file()
 
 
+@pytest.mark.slow
 def test_a_comparison_report_reads_each_runs_metrics_once(comparison: Path, monkeypatch: pytest.MonkeyPatch):
     reads: list[Path] = []
     read_text = Path.read_text
@@ -63,6 +65,7 @@ def test_a_comparison_report_reads_each_runs_metrics_once(comparison: Path, monk
     assert sorted(reads) == sorted(comparison / m / f"seed{s}" for m in ("ive", "random") for s in (0, 1))
 
 
+@pytest.mark.slow
 def test_a_run_report_has_a_timeline_entry_for_every_cycle_and_interaction(comparison: Path):
     run_dir = comparison / "ive" / "seed0"
     page = (run_dir / REPORT_FILE).read_text()
@@ -87,6 +90,7 @@ def test_a_run_report_has_a_timeline_entry_for_every_cycle_and_interaction(compa
     assert "Unique evaluation scene graphs" in page and "complete" in page
 
 
+@pytest.mark.slow
 def test_model_calls_and_tokens_show_in_their_cycle(comparison: Path, tmp_path: Path):
     run_dir = tmp_path / "run"
     shutil.copytree(comparison / "ive" / "seed1", run_dir)
@@ -205,6 +209,7 @@ def figure_problems(loaded: Loaded, captions: list[str], colours: list[tuple[int
     return problems
 
 
+@pytest.mark.slow
 def test_the_comparison_report_renders_its_figures_in_chromium(comparison: Path, browser):
     loaded = load(browser, comparison / REPORT_FILE)
     assert loaded.errors == []
@@ -216,6 +221,7 @@ def test_the_comparison_report_renders_its_figures_in_chromium(comparison: Path,
     assert all(i["complete"] and i["width"] > 0 for i in loaded.images)
 
 
+@pytest.mark.slow
 def test_a_run_report_renders_and_its_timeline_opens_in_chromium(comparison: Path, browser):
     loaded = load(browser, comparison / "ive" / "seed0" / REPORT_FILE, open_first_details=True)
     assert loaded.errors == [] and offsite_requests(loaded) == []
@@ -228,6 +234,7 @@ def test_a_run_report_renders_and_its_timeline_opens_in_chromium(comparison: Pat
     assert all(i["box"]["width"] <= 140 for i in shown)  # thumbnails, not full frames
 
 
+@pytest.mark.slow
 def test_the_browser_checks_fail_on_a_broken_page(comparison: Path, browser, tmp_path: Path):
     page = (comparison / REPORT_FILE).read_text()
     broken = tmp_path / "broken.html"

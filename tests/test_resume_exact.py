@@ -118,6 +118,7 @@ def uninterrupted(tmp_path_factory) -> dict:
 # --- interrupted in process, as Ctrl-C does ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_run_interrupted_at_five_points_and_resumed_equals_the_uninterrupted_run(tmp_path: Path, uninterrupted):
     out = tmp_path / "interrupted"
     points = [2, 5, 6, 8, 13]  # 6: an episode boundary; the others mostly inside multi-skill cycles

@@ -136,6 +136,7 @@ def test_re3_rewards_a_novel_observation_more_than_one_repeated_in_the_buffer(sb
 # --- end-to-end ------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sac_rnd_learns_online_and_records_every_interaction(sb3, tmp_path: Path):
     out = tmp_path / "rnd"
     config = config_for("sac-rnd", steps=30, episode_length=15, save_frames=False)
@@ -163,6 +164,7 @@ def test_sac_rnd_learns_online_and_records_every_interaction(sb3, tmp_path: Path
     assert (out / "rl" / "latest").is_file()
 
 
+@pytest.mark.slow
 def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3, tmp_path: Path):
     out = tmp_path / "re3"
     config = config_for("sac-re3", steps=30, episode_length=20, save_frames=False)
@@ -213,6 +215,7 @@ def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3
     assert stats["recorded_steps"] == 30 and stats["env_steps"] == 30
 
 
+@pytest.mark.slow
 def test_pretraining_steps_train_the_learner_but_are_not_recorded(sb3, tmp_path: Path):
     out = tmp_path / "pre"
     config = config_for("sac-rnd", steps=8, episode_length=8, pretrain_steps=12, save_frames=False)

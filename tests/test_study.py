@@ -29,6 +29,8 @@ from ive.play.study import is_study, study_of, write_study_index
 from ive.runs.store import RunStore
 from ive.runs.summary import metrics_at
 
+pytestmark = pytest.mark.slow  # every test plays whole study sessions and compares them
+
 STACK = "move(green star, Stacked On, yellow block)"
 
 PARTICIPANTS = {

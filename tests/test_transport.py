@@ -102,6 +102,7 @@ def test_each_attempt_gets_the_whole_timeout_and_a_trickle_is_retried_like_a_han
     assert time.monotonic() - started < 3.5  # the first attempt cut at 1 s, not after the drip's 5 s
 
 
+@pytest.mark.slow
 def test_a_kept_alive_connection_is_reused_and_never_cut_once_its_call_is_done():
     with FakeOpenAIServer(default="ok", keep_alive=True) as server:
         model = model_at(server.url, timeout=1.0)
@@ -120,6 +121,7 @@ def test_a_trickle_on_a_kept_alive_connection_is_cut_off_too():
     assert "timed out" in str(error) and error.latency_s < 3.0  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow
 def test_a_trickling_server_stops_the_run_with_exit_code_1(tmp_path: Path):
     out = tmp_path / "run"
     with FakeOpenAIServer(default=Reply.drip(every_s=0.25, for_s=4.0)) as server:
