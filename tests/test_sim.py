@@ -126,6 +126,17 @@ def test_same_seed_gives_the_same_scene_bit_for_bit_in_another_process():
         assert other.stdout.strip() == _fingerprint(env)
 
 
+def test_processes_that_exit_without_cleanup_share_one_mesh_directory_and_leave_no_other(tmp_path):
+    # Worker processes (multiprocessing, Ray) end in os._exit, which skips atexit: nothing may rely on it.
+    code = "import os\nfrom ive.sim import TabletopEnv\nTabletopEnv(preset='vima5', seed=0).observe()\nos._exit(0)\n"
+    for _ in range(2):
+        subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert len(left) == 1 and left[0].startswith("ive-sim-meshes-"), left
+    meshes = list((tmp_path / left[0]).iterdir())
+    assert meshes and all(m.suffix == ".obj" for m in meshes)  # whole files only, no partial ones
+
+
 def test_reset_is_history_free_acting_after_it_repeats_a_fresh_run():
     with TabletopEnv(n_objects=6, seed=7) as fresh, TabletopEnv(n_objects=6, seed=2) as used:
         used.pick_place(xy(used, used.objects[0]), xy(used, used.objects[1]))

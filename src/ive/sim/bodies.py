@@ -1,17 +1,20 @@
 """PyBullet bodies for the tabletop: the table, and objects built from `shapes` geometry, with shape caching.
 
 Collision shapes are compounds of convex hulls, one per `shapes.Piece`, loaded from small Wavefront OBJ
-files that this module writes once per process into a temporary directory (PyBullet's
-`createCollisionShapeArray` takes convex meshes only as files). Visual shapes are in-memory meshes.
-Shape ids are cached per physics client; the visual meshes' vertex lists, once per process. This module
+files (PyBullet's `createCollisionShapeArray` takes convex meshes only as files). They live in one directory
+per user under the temporary directory, named by a hash of their text, and are written atomically: every
+process (worker processes too, which exit without running `atexit`) shares them, and none leaves a copy.
+Visual shapes are in-memory meshes. Shape ids are cached per physics client; the visual meshes' vertex lists,
+once per process. This module
 knows nothing of scenes, cameras or agents.
 """
 
 from __future__ import annotations
 
-import atexit
 import functools
-import shutil
+import getpass
+import hashlib
+import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,26 +27,36 @@ OBJECT_MASS = 0.1
 
 LATERAL_FRICTION = 0.6
 
-_MESH_DIR: Path | None = None
+_PRIVATE_MESH_DIR: Path | None = None
 
 
-def _mesh_dir() -> Path:
-    global _MESH_DIR
-    if _MESH_DIR is None:
-        _MESH_DIR = Path(tempfile.mkdtemp(prefix="ive-sim-meshes-"))
-        atexit.register(shutil.rmtree, _MESH_DIR, True)
-    return _MESH_DIR
+def mesh_dir() -> Path:
+    """The directory of the collision meshes: ``ive-sim-meshes-<user>`` in the temporary directory, made where
+    absent; a private one (``mkdtemp``) when that name is taken by a directory this user does not own."""
+    global _PRIVATE_MESH_DIR
+    if _PRIVATE_MESH_DIR is not None:
+        return _PRIVATE_MESH_DIR
+    directory = Path(tempfile.gettempdir()) / f"ive-sim-meshes-{getpass.getuser()}"
+    directory.mkdir(mode=0o700, exist_ok=True)
+    if directory.is_dir() and not directory.is_symlink() and directory.stat().st_uid == os.getuid():
+        return directory
+    _PRIVATE_MESH_DIR = Path(tempfile.mkdtemp(prefix="ive-sim-meshes-"))
+    return _PRIVATE_MESH_DIR
 
 
 def piece_files(shape: str) -> list[str]:
-    """Paths of the OBJ files holding the convex pieces of `shape`, written on first use."""
+    """Paths of the OBJ files holding the convex pieces of `shape`, written where absent."""
     geometry = shape_geometry(shape)
     stem = shape.replace(" ", "_")
+    directory = mesh_dir()
     paths = []
     for i, piece in enumerate(geometry.pieces):
-        path = _mesh_dir() / f"{stem}_{i}.obj"
+        text = piece_obj_text(piece)
+        path = directory / f"{stem}_{i}_{hashlib.sha256(text.encode()).hexdigest()[:16]}.obj"
         if not path.exists():
-            path.write_text(piece_obj_text(piece))
+            partial = path.with_name(f"{path.name}.{os.getpid()}.partial")
+            partial.write_text(text)
+            partial.replace(path)  # atomic: another process never reads half a file
         paths.append(str(path))
     return paths
 
