@@ -10,6 +10,7 @@ import importlib.util
 import json
 import pickle
 import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -165,8 +166,11 @@ def test_sac_rnd_learns_online_and_records_every_interaction(sb3, tmp_path: Path
 
 
 @pytest.mark.slow
-def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3, tmp_path: Path):
+def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3, tmp_path: Path, monkeypatch):
     out = tmp_path / "re3"
+    scratch = tmp_path / "tmp"  # the temporary directory, where SB3's default logger makes a folder per learn()
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     config = config_for("sac-re3", steps=30, episode_length=20, save_frames=False)
 
     def interrupt_at(step: int):
@@ -213,6 +217,7 @@ def test_sac_re3_resumes_after_interruptions_with_nothing_lost_or_duplicated(sb3
     final = checkpoint_state()
     assert final["recorded"] == 30 and final["buffered"] == 30 and final["num_timesteps"] == 30
     assert stats["recorded_steps"] == 30 and stats["env_steps"] == 30
+    assert not list(scratch.glob("SB3-*")), "a learner (new or resumed) left a log folder in the temporary directory"
 
 
 @pytest.mark.slow

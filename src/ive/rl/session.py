@@ -52,6 +52,7 @@ require_rl()
 
 import torch  # noqa: E402
 from stable_baselines3 import SAC  # noqa: E402
+from stable_baselines3.common.logger import Logger  # noqa: E402
 from stable_baselines3.common.vec_env import DummyVecEnv  # noqa: E402
 
 from .buffer import IntrinsicReplayBuffer  # noqa: E402
@@ -212,6 +213,7 @@ class RLSession:
         return self._attach(model)
 
     def _attach(self, model: _SAC) -> _SAC:
+        model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default makes an empty /tmp/SB3-* per learn()
         model.replay_buffer.intrinsic = self.intrinsic
         model.before_collect = self._before_collect
         model.after_store = self._after_store
