@@ -1,0 +1,102 @@
+"""Outlines of flat pieces from their masks: the polygon an object's top view shows, and its edges.
+
+What the edge-alignment tool (the paper's tangram appendix) plans from: the outer contour of an object's
+visible mask (OpenCV's `findContours`), simplified by `approxPolyDP` to within `EPSILON` of its perimeter
+(the appendix's 0.02), its corners back-projected to the workspace frame through the same per-pixel points
+every other measurement uses. Perception only: masks and depth, never a simulator's polygons.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+EPSILON = 0.02
+"""`approxPolyDP`'s tolerance as a share of the contour's perimeter (the paper's tangram appendix)."""
+
+
+@dataclass(frozen=True)
+class Edge:
+    """One side of a counter-clockwise polygon, from `start` to `end` (workspace xy, m); the piece lies on its left."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+
+    @property
+    def length(self) -> float:
+        return math.dist(self.start, self.end)
+
+    @property
+    def midpoint(self) -> tuple[float, float]:
+        return ((self.start[0] + self.end[0]) / 2, (self.start[1] + self.end[1]) / 2)
+
+    @property
+    def angle(self) -> float:
+        """Its direction (rad, counter-clockwise from +x)."""
+        return math.atan2(self.end[1] - self.start[1], self.end[0] - self.start[0])
+
+    @property
+    def outward(self) -> tuple[float, float]:
+        """The unit normal pointing away from the piece (to the edge's right)."""
+        return (math.sin(self.angle), -math.cos(self.angle))
+
+
+def edges(polygon: np.ndarray) -> list[Edge]:
+    """The sides of a polygon (k, 2), in order, the last closing it."""
+    corners = [(float(x), float(y)) for x, y in np.asarray(polygon, dtype=float)]
+    return [Edge(corners[i], corners[(i + 1) % len(corners)]) for i in range(len(corners))]
+
+
+def signed_area(polygon: np.ndarray) -> float:
+    """The shoelace area (m^2): positive for a counter-clockwise polygon."""
+    x, y = np.asarray(polygon, dtype=float).T
+    return float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) / 2
+
+
+def centroid(polygon: np.ndarray) -> tuple[float, float]:
+    """The area centroid of a simple polygon (k, 2)."""
+    p = np.asarray(polygon, dtype=float)
+    q = np.roll(p, -1, axis=0)
+    cross = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+    area = cross.sum() / 2
+    if abs(area) < 1e-12:
+        mean = p.mean(axis=0)
+        return (float(mean[0]), float(mean[1]))
+    return (
+        float(((p[:, 0] + q[:, 0]) * cross).sum() / (6 * area)),
+        float(((p[:, 1] + q[:, 1]) * cross).sum() / (6 * area)),
+    )
+
+
+def counter_clockwise(polygon: np.ndarray) -> np.ndarray:
+    """The polygon with its corners in counter-clockwise order (as seen from above, +z)."""
+    p = np.asarray(polygon, dtype=float)
+    return p if signed_area(p) >= 0 else p[::-1].copy()
+
+
+def mask_outline(mask: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | None:
+    """The simplified outer contour of the largest blob of a boolean image mask, as (k, 2) pixel (row, col)
+    corners, or None for an empty mask or one too small to have three corners."""
+    import cv2
+
+    image = np.ascontiguousarray(mask, dtype=np.uint8)
+    contours, _ = cv2.findContours(image, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    contour = max(contours, key=cv2.contourArea)
+    simplified = cv2.approxPolyDP(contour, epsilon * cv2.arcLength(contour, True), True)[:, 0, :]
+    if len(simplified) < 3:
+        return None
+    return simplified[:, ::-1].astype(np.int64)  # OpenCV's (x, y) = (col, row)
+
+
+def outline(mask: np.ndarray, points: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | None:
+    """An object's top-view polygon in the workspace frame: `mask_outline`'s corners back-projected through
+    `points` (H, W, 3), counter-clockwise from above; None when the mask has no outline."""
+    corners = mask_outline(mask, epsilon)
+    if corners is None:
+        return None
+    xy = np.asarray(points, dtype=float)[corners[:, 0], corners[:, 1], :2]
+    return counter_clockwise(xy)
