@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ive.perception.polygons import centroid, edges, mask_outline, outline, signed_area
+from ive.perception.polygons import centroid, edges, grown, mask_outline, outline, signed_area
 from ive.sim.tangram import SIDE, TANGRAM_SET, tangram_polygons
 from ive.tools.alignment import (
     best_alignment,
@@ -24,16 +24,14 @@ PIECES = tangram_polygons()
 
 
 def top_view(polygons: list[np.ndarray], size: int = 400) -> tuple[list[np.ndarray], np.ndarray]:
-    """Boolean masks of the polygons (placed about the image centre) and the per-pixel points of a flat
-    table seen straight down: x along columns, y along rows, PITCH apart."""
-    masks = []
-    for polygon in polygons:
-        mask = np.zeros((size, size), np.uint8)
-        pixels = np.round(np.asarray(polygon) / PITCH + size / 2).astype(np.int32)  # (x, y) = (col, row)
-        cv2.fillPoly(mask, [pixels.reshape(-1, 1, 2)], 1)
-        masks.append(mask.astype(bool))
+    """What a camera straight above a flat table sees: each polygon's mask (the pixels whose centre falls
+    inside it, as a renderer's segmentation labels them) and the per-pixel points, PITCH apart."""
+    from matplotlib.path import Path as Outline
+
     rows, cols = np.mgrid[0:size, 0:size]
     points = np.stack([(cols - size / 2) * PITCH, (rows - size / 2) * PITCH, np.zeros((size, size))], axis=-1)
+    centres = points[..., :2].reshape(-1, 2)
+    masks = [Outline(polygon).contains_points(centres).reshape(size, size) for polygon in polygons]
     return masks, points
 
 
@@ -56,12 +54,24 @@ def test_each_pieces_outline_from_its_mask_has_its_corners_and_edges(kind: str):
     (mask,), points = top_view([turned])
     corners = mask_outline(mask)
     assert corners is not None and len(corners) == len(PIECES[kind])
-    polygon = outline(mask, points)
+    polygon = outline(mask, points, PITCH)
     assert signed_area(polygon) > 0
     found = sorted(e.length for e in edges(polygon))
     true = sorted(e.length for e in edges(turned))
-    assert np.allclose(found, true, atol=3 * PITCH), (found, true)
+    assert np.allclose(found, true, atol=3 * PITCH), (found, true)  # corners are found to about a pixel
     assert math.dist(centroid(polygon), centroid(turned)) < 2 * PITCH
+
+
+def test_growing_a_polygon_moves_every_edge_outward_by_the_distance():
+    square = PIECES["square"]
+    side = edges(square)[0].length
+    assert sorted(e.length for e in edges(grown(square, 0.002))) == pytest.approx([side + 0.004] * 4)
+    triangle = PIECES["small triangle"]
+    bigger = grown(triangle, 0.003)
+    for old, new in zip(edges(triangle), edges(bigger), strict=True):
+        assert abs(wrap(old.angle - new.angle)) < 1e-9
+        offset = np.dot(np.subtract(new.start, old.start), old.outward)
+        assert offset == pytest.approx(0.003)
 
 
 def test_an_empty_mask_has_no_outline():
@@ -126,8 +136,8 @@ def test_a_placement_planned_from_masks_is_flush_for_the_true_pieces():
     large, medium = PIECES["large triangle"], PIECES["medium triangle"]
     source_true = rotate(medium, -0.8, (0.0, 0.0)) + (0.1, 0.1)
     (mask_s, mask_t), points = top_view([source_true, large])
-    seen = outline(mask_s, points)
-    found = best_alignment(seen, outline(mask_t, points))
+    seen = outline(mask_s, points, PITCH)
+    found = best_alignment(seen, outline(mask_t, points, PITCH))
     assert found is not None
     about = centroid(seen)  # the plan turns the seen outline about its centroid and moves that to `centre`
     placed_true = rotate(source_true, found.rotation, about) + np.subtract(found.centre, about)

@@ -969,12 +969,14 @@ _register_downstream_commands()
 @app.command("list")
 def list_command(
     what: Annotated[
-        str | None, typer.Argument(help="methods, tools, worlds, oracles or models (default: every one).")
+        str | None,
+        typer.Argument(help="methods, tools, worlds, oracles, models, presets or shapes (default: every one)."),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per entry instead of tables.")] = False,
 ) -> None:
-    """List what ive knows by name: the methods, tools, worlds, oracles and model backends a command can name,
-    where each came from (built in, or the plugin that registered it) and what it is, in one line.
+    """List what ive knows by name: the methods, tools, worlds, oracles, model backends, tabletop presets and
+    shapes a command or config can name, where each came from (built in, or the plugin that registered it)
+    and what it is, in one line.
 
     Plugins (IVE_PLUGINS, `ive.plugins` entry points) are loaded first, so what they add is listed too."""
     from rich.table import Table

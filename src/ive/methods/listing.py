@@ -5,6 +5,8 @@ from __future__ import annotations
 from ive.models.specs import BACKENDS
 from ive.registry import Registry
 from ive.sim.oracle import ORACLES
+from ive.sim.scene import PRESETS
+from ive.sim.shapes import SHAPE_SOURCES
 from ive.tools.catalog import TOOLS
 
 from .registry import METHODS
@@ -12,6 +14,10 @@ from .worlds import WORLDS
 
 
 def registries() -> dict[str, Registry]:
-    """The registries by what `ive list` calls them: methods, tools, worlds, oracles and models (the kinds of
-    model backend), each with what the built-ins and the plugins loaded so far registered."""
-    return {"methods": METHODS, "tools": TOOLS, "worlds": WORLDS, "oracles": ORACLES, "models": BACKENDS}
+    """The registries by what `ive list` calls them: methods, tools, worlds, oracles, models (the kinds of
+    model backend), and the tabletop's presets and shapes, each with what the built-ins and the plugins loaded
+    so far registered."""
+    return {
+        "methods": METHODS, "tools": TOOLS, "worlds": WORLDS, "oracles": ORACLES, "models": BACKENDS,
+        "presets": PRESETS, "shapes": SHAPE_SOURCES,
+    }  # fmt: skip

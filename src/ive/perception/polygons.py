@@ -92,11 +92,34 @@ def mask_outline(mask: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | Non
     return simplified[:, ::-1].astype(np.int64)  # OpenCV's (x, y) = (col, row)
 
 
-def outline(mask: np.ndarray, points: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | None:
+def grown(polygon: np.ndarray, distance: float) -> np.ndarray:
+    """A convex counter-clockwise polygon with every edge moved `distance` (m) outward (negative: inward)."""
+    p = np.asarray(polygon, dtype=float)
+    sides = edges(p)
+    corners = []
+    for before, after in zip(sides[-1:] + sides[:-1], sides, strict=True):
+        a = np.asarray(before.start) + distance * np.asarray(before.outward)
+        b = np.asarray(after.start) + distance * np.asarray(after.outward)
+        da = np.subtract(before.end, before.start)
+        db = np.subtract(after.end, after.start)
+        cross = da[0] * db[1] - da[1] * db[0]
+        if abs(cross) < 1e-12:  # a straight corner: move it along the normal
+            corners.append(b)
+            continue
+        t = ((b - a)[0] * db[1] - (b - a)[1] * db[0]) / cross
+        corners.append(a + t * da)
+    return np.asarray(corners)
+
+
+def outline(
+    mask: np.ndarray, points: np.ndarray, pixel_pitch: float = 0.0, epsilon: float = EPSILON
+) -> np.ndarray | None:
     """An object's top-view polygon in the workspace frame: `mask_outline`'s corners back-projected through
-    `points` (H, W, 3), counter-clockwise from above; None when the mask has no outline."""
+    `points` (H, W, 3), counter-clockwise from above, grown by half of `pixel_pitch` (m) since the contour runs
+    through the centres of the mask's boundary pixels, half a pixel inside the object's edge; None when the
+    mask has no outline."""
     corners = mask_outline(mask, epsilon)
     if corners is None:
         return None
-    xy = np.asarray(points, dtype=float)[corners[:, 0], corners[:, 1], :2]
-    return counter_clockwise(xy)
+    xy = counter_clockwise(np.asarray(points, dtype=float)[corners[:, 0], corners[:, 1], :2])
+    return grown(xy, pixel_pitch / 2) if pixel_pitch else xy

@@ -9,6 +9,7 @@
 
 import gymnasium as _gymnasium
 
+from . import tangram  # noqa: F401  (registers the tangram's pieces and preset, as a plugin would)
 from .camera import CameraConfig, CameraModel, front_camera, top_camera
 from .env import PhysicsConfig, PickPlaceError, TabletopEnv
 from .grid import grid_overlay, save_grid_overlay
@@ -27,8 +28,8 @@ from .oracle import (
     evaluation_graphs,
     oracle_named,
 )
-from .scene import PRESETS, ObjectSpec, SceneError
-from .shapes import COLOURS, SHAPES, UnknownShapeError
+from .scene import PRESETS, ObjectSpec, SceneError, register_preset
+from .shapes import COLOURS, SHAPE_SOURCES, SHAPES, UnknownShapeError, register_shape
 from .snapshot import save_snapshot
 
 if GYM_ENV_ID not in _gymnasium.registry:  # a string entry point: registering imports nothing
@@ -44,6 +45,7 @@ __all__ = [
     "PRESETS",
     "RIGHT_OF",
     "SHAPES",
+    "SHAPE_SOURCES",
     "CameraConfig",
     "CameraModel",
     "Contact",
@@ -60,6 +62,8 @@ __all__ = [
     "evaluation_graph",
     "evaluation_graphs",
     "oracle_named",
+    "register_preset",
+    "register_shape",
     "front_camera",
     "grid_overlay",
     "save_grid_overlay",

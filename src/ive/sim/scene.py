@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ive.registry import Registry
 from ive.world import DEFAULT_WORKSPACE, Workspace
 
 from .shapes import COLOURS, SHAPES, colour_rgb, shape_geometry
@@ -35,26 +36,42 @@ class ObjectSpec:
         return f"{self.colour} {self.shape}"
 
 
-PRESETS: dict[str, tuple[ObjectSpec, ...]] = {
-    "vima5": (
-        ObjectSpec("block", "yellow"),
-        ObjectSpec("heart", "white"),
-        ObjectSpec("ring", "blue"),
-        ObjectSpec("round", "red"),
-        ObjectSpec("star", "green"),
-    ),
-    "vima4": (
-        ObjectSpec("block", "yellow"),
-        ObjectSpec("bowl", "blue"),
-        ObjectSpec("heart", "red"),
-        ObjectSpec("cross", "green"),
-    ),
-}
-"""Named scenes: ``vima5`` is the paper's five objects; ``vima4`` a four-object scene of the same kind."""
-
-
 class SceneError(ValueError):
     """A scene that cannot be built: a bad preset, count or shape list, or no room to place it."""
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named scene: its objects, and one line on what it is."""
+
+    objects: tuple[ObjectSpec, ...]
+    description: str
+
+
+PRESETS: Registry[Preset] = Registry("preset", lambda preset: preset.description)
+"""Named scenes (`--preset`, `ive list presets`): ``vima5`` is the paper's five objects; ``vima4`` a four-object
+scene of the same kind; more join with `register_preset`."""
+
+
+def register_preset(name: str, objects: Sequence[ObjectSpec], description: str) -> Preset:
+    """Make a scene of one's own known by name (`--preset NAME`); its objects must have distinct names."""
+    specs = tuple(objects)
+    names = [spec.name for spec in specs]
+    if len(set(names)) != len(names) or not specs:
+        raise SceneError(f"a preset needs objects with distinct names; {name!r} has {names}")
+    return PRESETS.register(name, Preset(specs, description), stacklevel=2)
+
+
+PRESETS.register("vima5", Preset(
+    (ObjectSpec("block", "yellow"), ObjectSpec("heart", "white"), ObjectSpec("ring", "blue"),
+     ObjectSpec("round", "red"), ObjectSpec("star", "green")),
+    "the paper's five objects (VimaBench's shapes and sizes)",
+))  # fmt: skip
+PRESETS.register("vima4", Preset(
+    (ObjectSpec("block", "yellow"), ObjectSpec("bowl", "blue"), ObjectSpec("heart", "red"),
+     ObjectSpec("cross", "green")),
+    "four objects of the same kind, with a bowl",
+))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -70,7 +87,7 @@ class PlacedObject:
 def preset_objects(name: str) -> tuple[ObjectSpec, ...]:
     if name not in PRESETS:
         raise SceneError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
-    return PRESETS[name]
+    return PRESETS[name].objects
 
 
 def choose_objects(

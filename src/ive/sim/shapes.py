@@ -17,9 +17,12 @@ yaw, so which axis is which does not matter).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from ive.registry import Registry
 
 _K16 = "kitting mesh, k = 1.6"
 _K18 = "kitting mesh, k = 1.8"
@@ -242,7 +245,46 @@ _BUILDERS = {
 }
 
 SHAPES: tuple[str, ...] = tuple(_BUILDERS)
-"""Names of the shapes the simulator can build."""
+"""Names of VimaBench's shapes, which random scenes draw from (`shape_geometry` builds registered ones too)."""
+
+
+@dataclass(frozen=True)
+class ShapeSource:
+    """How a shape is built: `build()` gives its convex pieces in metres, in its body frame."""
+
+    build: Callable[[], Sequence[Piece]]
+    description: str
+
+
+SHAPE_SOURCES: Registry[ShapeSource] = Registry("shape", lambda source: source.description)
+"""Every shape the simulator can build by name (`ive list shapes`): VimaBench's, then registered ones."""
+
+
+def _vimabench_shape(name: str) -> Callable[[], list[Piece]]:
+    return lambda: _scaled(_BUILDERS[name](), SIZES[name][0])
+
+
+for _name in _BUILDERS:
+    SHAPE_SOURCES.register(_name, ShapeSource(_vimabench_shape(_name), SIZES[_name][1]))
+
+
+def flat_prism(polygon: np.ndarray, height: float) -> Piece:
+    """A convex prism `height` (m) tall over a convex polygon (k, 2) in metres, its base at z = -height / 2."""
+    return _prism(np.asarray(polygon, dtype=np.float64), -height / 2, height / 2)
+
+
+def register_shape(name: str, build: Callable[[], Sequence[Piece]], description: str) -> None:
+    """Make a shape of one's own buildable by name (an `ObjectSpec`'s shape, a preset's), at the size `build`
+    gives, moved so its bounding box is centred on the body origin. Random scenes do not draw it."""
+
+    def centred() -> list[Piece]:
+        pieces = list(build())
+        vertices = np.concatenate([p.vertices for p in pieces])
+        offset = (vertices.max(axis=0) + vertices.min(axis=0)) / 2
+        return [Piece(p.bottom - offset, p.top - offset) for p in pieces]
+
+    SHAPE_SOURCES.register(name, ShapeSource(centred, description), stacklevel=2)
+
 
 COLOURS: dict[str, tuple[float, float, float]] = {
     "red": (0.85, 0.16, 0.16),
@@ -269,11 +311,11 @@ _CACHE: dict[str, ShapeGeometry] = {}
 
 
 def shape_geometry(name: str) -> ShapeGeometry:
-    """The convex pieces of shape `name` (cached; one of `SHAPES`)."""
-    if name not in _BUILDERS:
-        raise UnknownShapeError(f"unknown shape {name!r}; expected one of {list(SHAPES)}")
+    """The convex pieces of shape `name` (cached; one of `SHAPE_SOURCES`)."""
+    if name not in SHAPE_SOURCES:
+        raise UnknownShapeError(f"unknown shape {name!r}; expected one of {list(SHAPE_SOURCES)}")
     if name not in _CACHE:
-        _CACHE[name] = ShapeGeometry(name, tuple(_scaled(_BUILDERS[name](), SIZES[name][0])))
+        _CACHE[name] = ShapeGeometry(name, tuple(SHAPE_SOURCES[name].build()))
     return _CACHE[name]
 
 

@@ -1,19 +1,28 @@
-"""The seven classic tangram pieces, as polygons at their classic proportions (pure geometry).
+"""The tangram (the paper's second kind of scene): the seven classic pieces as thin coloured prisms, and the
+``tangram`` preset, registered through the seams a plugin uses (`register_shape`, `register_preset`).
 
 Cut from one square of side `SIDE`: two large right isosceles triangles (hypotenuse = the side), one medium
 (hypotenuse = half the diagonal), two small (hypotenuse = half the side), a square and a parallelogram (sides
 half the side and a quarter of the diagonal, angles 45 and 135 degrees). Each polygon is counter-clockwise
-and centred on its area centroid; together the seven tile the square (their areas sum to SIDE^2).
+and centred on its area centroid; together the seven tile the square (their areas sum to SIDE^2). The prisms
+are `HEIGHT` thick; the preset's layouts are seeded like every scene's, each piece at a random yaw.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
+from .scene import ObjectSpec, register_preset
+from .shapes import Piece, flat_prism, register_shape
+
 SIDE = 0.2
 """The side (m) of the square the seven pieces tile."""
+
+HEIGHT = 0.015
+"""The pieces' thickness (m)."""
 
 
 def _centred(corners: list[tuple[float, float]]) -> np.ndarray:
@@ -45,3 +54,20 @@ TANGRAM_SET = (
     "parallelogram",
 )  # fmt: skip
 """The kinds of the seven pieces of one set."""
+
+TANGRAM_COLOURS = ("red", "blue", "green", "yellow", "orange", "purple", "cyan")
+"""The colour of each piece of `TANGRAM_SET`, in order (so the two large and the two small triangles differ)."""
+
+
+def _prism_of(polygon: np.ndarray) -> Callable[[], list[Piece]]:
+    return lambda: [flat_prism(polygon, HEIGHT)]
+
+
+def _register() -> None:
+    for kind, polygon in tangram_polygons().items():
+        register_shape(kind, _prism_of(polygon), f"tangram piece, {HEIGHT * 100:g} cm thick")
+    objects = [ObjectSpec(kind, colour) for kind, colour in zip(TANGRAM_SET, TANGRAM_COLOURS, strict=True)]
+    register_preset("tangram", objects, f"the seven tangram pieces of a {SIDE * 100:g} cm square")
+
+
+_register()

@@ -1,0 +1,100 @@
+"""The tangram scene: its seven pieces as registered shapes, the ``tangram`` preset on ive's table, and the
+seams it is built through (`register_shape`, `register_preset`, `ive list`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet
+import pytest
+from typer.testing import CliRunner
+
+from ive.cli import app
+from ive.perception import perceive
+from ive.perception.polygons import edges, outline
+from ive.sim import SHAPES, TabletopEnv
+from ive.sim.scene import ObjectSpec, SceneError, choose_objects, register_preset
+from ive.sim.shapes import register_shape, shape_geometry
+from ive.sim.tangram import HEIGHT, SIDE, TANGRAM_SET, tangram_polygons
+from ive.testing import check_robot
+
+
+@pytest.fixture
+def tangram():
+    with TabletopEnv(preset="tangram", seed=0) as env:
+        yield env
+
+
+def yaw(quaternion) -> float:
+    return pybullet.getEulerFromQuaternion(quaternion)[2]
+
+
+def test_the_preset_lays_seven_distinct_flat_pieces_on_the_table(tangram):
+    assert len(tangram.objects) == len(set(tangram.objects)) == 7
+    assert sorted(name.split(" ", 1)[1] for name in tangram.objects) == sorted(TANGRAM_SET)
+    for name, pose in tangram.object_poses().items():
+        low, high = np.asarray(pose.extent_min), np.asarray(pose.extent_max)
+        assert high[2] - low[2] == pytest.approx(HEIGHT, abs=1e-3), name  # lying flat, not tipped
+        assert low[2] == pytest.approx(tangram.workspace.table_z, abs=2e-3), name
+        assert tangram.workspace.contains(*pose.position[:2])
+
+
+def test_each_pieces_geometry_is_its_polygon_at_the_classic_size():
+    for kind, polygon in tangram_polygons().items():
+        size = shape_geometry(kind).size
+        assert np.allclose(size[:2], np.ptp(polygon, axis=0), atol=1e-9)
+        assert size[2] == pytest.approx(HEIGHT)
+    assert np.ptp(tangram_polygons()["large triangle"], axis=0)[0] == pytest.approx(SIDE / math.sqrt(2))
+
+
+def test_the_tangram_is_a_robot_and_layouts_are_seeded(tangram):
+    check_robot(tangram)
+    with TabletopEnv(preset="tangram", seed=0) as again:
+        assert again.object_poses() == TabletopEnv(preset="tangram", seed=0).object_poses()
+
+
+def test_a_piece_is_picked_and_turned_about_z_only(tangram):
+    name = "cyan parallelogram"
+    before = tangram.object_poses()[name]
+    seen = perceive(tangram.observe(), tangram.workspace).objects[name]
+    result = tangram.pick_place(seen.pick_point[:2], seen.pick_point[:2], rotation=0.5)  # turned where it lay
+    assert result.picked == name and not result.toppled
+    after = tangram.object_poses()[name]
+    turned = math.remainder(yaw(after.orientation) - yaw(before.orientation), 2 * math.pi)
+    assert turned == pytest.approx(0.5, abs=0.05)
+    roll, pitch, _ = pybullet.getEulerFromQuaternion(after.orientation)
+    assert abs(roll) < 0.02 and abs(pitch) < 0.02
+
+
+def test_a_pieces_outline_from_the_top_camera_has_its_corners(tangram):
+    perception = perceive(tangram.observe(), tangram.workspace)
+    for name in tangram.objects:
+        seen = perception.objects[name]
+        polygon = outline(seen.mask, perception.points, perception.pixel_pitch)
+        kind = name.split(" ", 1)[1]
+        assert polygon is not None and len(polygon) == len(tangram_polygons()[kind]), name
+        longest = max(e.length for e in edges(polygon))
+        true = max(e.length for e in edges(tangram_polygons()[kind]))
+        assert longest == pytest.approx(true, abs=0.006), name  # within about a top-camera pixel (3.9 mm)
+
+
+def test_random_scenes_never_draw_the_tangram_pieces():
+    assert not set(SHAPES) & set(TANGRAM_SET)
+    rng = np.random.default_rng(0)
+    assert all(spec.shape in SHAPES for _ in range(50) for spec in choose_objects(rng, 8))
+
+
+def test_a_shape_and_a_preset_register_once_and_a_preset_needs_distinct_names():
+    with pytest.raises(ValueError, match="registered already"):
+        register_shape("square", lambda: [], "again")
+    with pytest.raises(SceneError, match="distinct names"):
+        register_preset("twins", [ObjectSpec("square", "red"), ObjectSpec("square", "red")], "two alike")
+
+
+def test_ive_list_shows_the_tangram_preset_and_its_pieces():
+    runner = CliRunner()
+    presets = runner.invoke(app, ["list", "presets"])
+    shapes = runner.invoke(app, ["list", "shapes"])
+    assert presets.exit_code == 0 and "tangram" in presets.output and "vima5" in presets.output
+    assert shapes.exit_code == 0 and all(kind in shapes.output for kind in set(TANGRAM_SET))
