@@ -12,6 +12,7 @@ import pytest
 from ive.perception.polygons import centroid, edges, grown, mask_outline, outline, signed_area
 from ive.sim.tangram import SIDE, TANGRAM_SET, tangram_polygons
 from ive.tools.alignment import (
+    STANDOFF,
     best_alignment,
     contact_length,
     overlap_area,
@@ -115,9 +116,9 @@ def test_two_small_triangles_are_put_flush_along_their_hypotenuses():
     assert best.contact == pytest.approx(hypotenuse, rel=0.02)  # the longest edge, flush along all of it
     assert best.overlap < 0.02 * signed_area(small)
     assert best.anti_parallel
-    together = signed_area(small) * 2  # and the two make the square's own area, without gaps
+    together = signed_area(small) * 2 + STANDOFF * hypotenuse  # a square (held STANDOFF apart), nothing sticking out
     hull = cv2.convexHull(np.vstack([small, best.polygon]).astype(np.float32))[:, 0, :]
-    assert signed_area(hull) == pytest.approx(together, rel=0.05)
+    assert signed_area(hull) == pytest.approx(together, rel=0.02)
 
 
 def test_an_obstacle_where_the_best_contact_would_be_sends_the_piece_to_another_edge():

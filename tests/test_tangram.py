@@ -16,8 +16,10 @@ from ive.perception.polygons import edges, outline
 from ive.sim import SHAPES, TabletopEnv
 from ive.sim.scene import ObjectSpec, SceneError, choose_objects, register_preset
 from ive.sim.shapes import register_shape, shape_geometry
-from ive.sim.tangram import HEIGHT, SIDE, TANGRAM_SET, tangram_polygons
-from ive.testing import check_robot
+from ive.sim.tangram import HEIGHT, SIDE, TANGRAM_SET, flush_contact, piece_polygon, tangram_polygons
+from ive.testing import check_robot, check_tool
+from ive.tools import ActionTools, FailureKind, ToolBox, tool_box
+from ive.tools.align import AlignTool
 
 
 @pytest.fixture
@@ -98,3 +100,49 @@ def test_ive_list_shows_the_tangram_preset_and_its_pieces():
     shapes = runner.invoke(app, ["list", "shapes"])
     assert presets.exit_code == 0 and "tangram" in presets.output and "vima5" in presets.output
     assert shapes.exit_code == 0 and all(kind in shapes.output for kind in set(TANGRAM_SET))
+
+
+# --- the edge-alignment tool in the simulator ------------------------------------------------------------------
+
+
+def _pose_polygon(env, name: str):
+    pose = env.object_poses()[name]
+    return piece_polygon(name.split(" ", 1)[1], pose.position, pose.orientation)
+
+
+def test_flush_contact_measures_the_share_of_the_shorter_edge_within_the_gap():
+    square = tangram_polygons()["square"]
+    side = edges(square)[0].length
+    share, gap = flush_contact(square, square + (side + 0.002, 0.0))
+    assert share == 1.0 and gap == pytest.approx(0.002)
+    assert flush_contact(square, square + (side + 0.01, 0.0))[0] == 0.0
+    half = flush_contact(square, square + (side + 0.002, side / 2))[0]
+    assert half == pytest.approx(0.5, abs=0.05)
+
+
+def test_the_align_tool_passes_check_tool_in_the_tangram(tangram):
+    check_tool(AlignTool(), tangram, executions=3)
+
+
+def test_a_piece_aligned_in_the_simulator_lies_flush_against_its_target(tangram):
+    tools = ActionTools(tangram, tangram.workspace, seed=0, tools=ToolBox([AlignTool()]))
+    moved, target = "green medium triangle", "yellow small triangle"
+    outcome = tools.execute(AlignTool().spec.skill(moved, target))
+    assert outcome.succeeded, outcome.message
+    share, gap = flush_contact(_pose_polygon(tangram, moved), _pose_polygon(tangram, target))
+    assert share >= 0.6 and gap < 0.005
+    assert outcome.result is not None and outcome.result.rotation != 0.0  # turned by the plan, not by the skill
+
+
+def test_align_refuses_a_piece_against_itself_and_an_unseen_target(tangram):
+    tools = ActionTools(tangram, tangram.workspace, seed=0, tools=ToolBox([AlignTool()]))
+    spec = AlignTool().spec
+    assert tools.execute(spec.skill("purple square", "purple square")).failure == FailureKind.BAD_SKILL
+    assert tools.execute(spec.skill("purple square", "ghost")).failure == FailureKind.TARGET_NOT_VISIBLE
+
+
+def test_a_models_align_skill_is_parsed_by_the_tool_box_that_holds_the_tool(tangram):
+    box = tool_box(["relation", "align"], tangram.workspace)
+    parsed = box.parse("align(red large triangle, purple square)\nalign(red large triangle)", tangram.objects)
+    assert [str(s) for s in parsed.skills] == ["align(red large triangle, purple square)"]
+    assert len(parsed.errors) == 1

@@ -53,6 +53,7 @@ from ive.tools import (
     Skill,
     SkillOutcome,
     ToolBox,
+    Touching,
 )
 from ive.world import DEFAULT_WORKSPACE, Observation, Workspace
 
@@ -112,7 +113,8 @@ class SkillEffectModel:
     Rules, read from each skill's `effect` in the tool box: the moved object leaves all its relations;
     `OnTop` puts it on the top of the target's stack; `Beside` puts it `RELATION_OFFSET` beside the
     target; `AtPoint` (a grid cell) puts it there and `Offset` that far from where it was, on the table;
-    `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict. From the
+    `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict; `Touching` (an
+    edge alignment) leaves it Near the target, where exactly not known ahead. From the
     imagined footprints it then takes its direction and distance class to every object (a detailed
     graph, `ive.perception.DETAILED_RELATIONS`) or is Near what it ends touching (a plain one).
     Corrections: a skill seen before from the same scene, the moved object lifted out (where it stood
@@ -229,6 +231,8 @@ class SkillEffectModel:
         edges = [Relation(moved, STACKED_ON, support)] if support is not None else []
         if state.graph.relations is DETAILED_RELATIONS:
             return edges + self._detailed_by_geometry(state, moved, centres, support)
+        if isinstance(effect, Touching):  # against the target; where exactly is not known ahead
+            return [Relation(moved, NEAR, effect.target)]
         if isinstance(effect, Beside):
             votes = self.near_counts.get((moved, effect.direction, effect.target))
             if votes and votes[1]:

@@ -64,12 +64,14 @@ CELL_MARGIN = 0.015
 
 @dataclass(frozen=True)
 class DropPoint:
-    """A place point (m): xy, the recorded drop height, and the free clearance measured there (m)."""
+    """A place point (m): xy, the recorded drop height, and the free clearance measured there (m); `rotation`
+    (rad, about z) when the plan itself chose the turn (an edge alignment), None for the tool's own."""
 
     x: float
     y: float
     z: float
     clearance: float = float("nan")
+    rotation: float | None = None
 
     @property
     def xy(self) -> tuple[float, float]:

@@ -76,20 +76,41 @@ def counter_clockwise(polygon: np.ndarray) -> np.ndarray:
     return p if signed_area(p) >= 0 else p[::-1].copy()
 
 
-def mask_outline(mask: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | None:
-    """The simplified outer contour of the largest blob of a boolean image mask, as (k, 2) pixel (row, col)
-    corners, or None for an empty mask or one too small to have three corners."""
+def _largest_contour(mask: np.ndarray) -> np.ndarray | None:
     import cv2
 
     image = np.ascontiguousarray(mask, dtype=np.uint8)
     contours, _ = cv2.findContours(image, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
+    return max(contours, key=cv2.contourArea)[:, 0, :] if contours else None  # (N, 2) as (col, row)
+
+
+def _corner_indices(contour: np.ndarray, epsilon: float) -> list[int]:
+    """Where along the contour `approxPolyDP`'s corners lie (indices, in contour order)."""
+    import cv2
+
+    closed = contour.reshape(-1, 1, 2)
+    corners = cv2.approxPolyDP(closed, epsilon * cv2.arcLength(closed, True), True)[:, 0, :]
+    first: dict[tuple[int, int], int] = {}
+    for index, (col, row) in enumerate(contour):
+        first.setdefault((int(col), int(row)), index)
+    return sorted(first[(int(col), int(row))] for col, row in corners)
+
+
+def mask_outline(mask: np.ndarray, epsilon: float = EPSILON) -> np.ndarray | None:
+    """The simplified outer contour of the largest blob of a boolean image mask, as (k, 2) pixel (row, col)
+    corners, or None for an empty mask or one too small to have three corners."""
+    contour = _largest_contour(mask)
+    if contour is None:
         return None
-    contour = max(contours, key=cv2.contourArea)
-    simplified = cv2.approxPolyDP(contour, epsilon * cv2.arcLength(contour, True), True)[:, 0, :]
-    if len(simplified) < 3:
-        return None
-    return simplified[:, ::-1].astype(np.int64)  # OpenCV's (x, y) = (col, row)
+    corners = _corner_indices(contour, epsilon)
+    return contour[corners][:, ::-1].astype(np.int64) if len(corners) >= 3 else None
+
+
+def _fitted_line(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The total-least-squares line through points (n, 2): a point on it and its unit direction."""
+    centre = xy.mean(axis=0)
+    _, _, axes = np.linalg.svd(xy - centre)
+    return centre, axes[0]
 
 
 def grown(polygon: np.ndarray, distance: float) -> np.ndarray:
@@ -114,12 +135,33 @@ def grown(polygon: np.ndarray, distance: float) -> np.ndarray:
 def outline(
     mask: np.ndarray, points: np.ndarray, pixel_pitch: float = 0.0, epsilon: float = EPSILON
 ) -> np.ndarray | None:
-    """An object's top-view polygon in the workspace frame: `mask_outline`'s corners back-projected through
-    `points` (H, W, 3), counter-clockwise from above, grown by half of `pixel_pitch` (m) since the contour runs
-    through the centres of the mask's boundary pixels, half a pixel inside the object's edge; None when the
-    mask has no outline."""
-    corners = mask_outline(mask, epsilon)
-    if corners is None:
+    """An object's top-view polygon in the workspace frame, counter-clockwise from above: `approxPolyDP`'s
+    corners split the contour into sides; each side is the line fitted through its contour pixels (the middle
+    four fifths of them, away from the rounded corners), back-projected through `points` (H, W, 3),
+    and the corners are where neighbouring lines meet. The polygon is then grown by half of `pixel_pitch`
+    (m): the contour runs through the centres of the mask's boundary pixels, half a pixel inside the edge.
+    None when the mask has no outline."""
+    contour = _largest_contour(mask)
+    if contour is None:
         return None
-    xy = counter_clockwise(np.asarray(points, dtype=float)[corners[:, 0], corners[:, 1], :2])
-    return grown(xy, pixel_pitch / 2) if pixel_pitch else xy
+    corners = _corner_indices(contour, epsilon)
+    if len(corners) < 3:
+        return None
+    xy = np.asarray(points, dtype=float)[contour[:, 1], contour[:, 0], :2]
+    lines = []
+    for k, start in enumerate(corners):
+        end = corners[(k + 1) % len(corners)]
+        side = np.arange(start, end + (len(contour) if end <= start else 0) + 1) % len(contour)
+        trim = len(side) // 10
+        inner = side[trim : len(side) - trim] if len(side) - 2 * trim >= 2 else side
+        lines.append(_fitted_line(xy[inner]))
+    polygon = []
+    for (p0, d0), (p1, d1) in zip(lines[-1:] + lines[:-1], lines, strict=True):
+        cross = d0[0] * d1[1] - d0[1] * d1[0]
+        if abs(cross) < 1e-9:  # two sides in line: keep the contour's own corner
+            polygon.append(p1)
+            continue
+        t = ((p1 - p0)[0] * d1[1] - (p1 - p0)[1] * d1[0]) / cross
+        polygon.append(p0 + t * d0)
+    ccw = counter_clockwise(np.asarray(polygon))
+    return grown(ccw, pixel_pitch / 2) if pixel_pitch else ccw

@@ -71,3 +71,45 @@ def _register() -> None:
 
 
 _register()
+
+
+# --- ground truth, for evaluation only ------------------------------------------------------------------------
+
+
+def piece_polygon(kind: str, position: tuple[float, float, float], orientation: tuple[float, ...]) -> np.ndarray:
+    """A piece's outline on the table from its ground-truth pose (what an evaluation measures; no agent reads
+    it): its polygon in the body frame (centred on its bounding box) turned by the pose's yaw and moved."""
+    polygon = tangram_polygons()[kind]
+    body = polygon - (polygon.max(axis=0) + polygon.min(axis=0)) / 2
+    x, y, z, w = orientation
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    c, s = math.cos(yaw), math.sin(yaw)
+    return body @ np.array([[c, s], [-s, c]]) + np.asarray(position[:2])
+
+
+def flush_contact(a: np.ndarray, b: np.ndarray, gap: float = 0.005, samples: int = 50) -> tuple[float, float]:
+    """How flush two pieces lie: over their pairs of facing edges (anti-parallel within 10 degrees), the largest
+    share of the shorter edge of a pair that lies within `gap` (m) of the other edge, beside it; and the median
+    gap (m) along that share's pair (inf when no edges face each other)."""
+    best_share, best_gap = 0.0, math.inf
+    corners_a, corners_b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    for i in range(len(corners_a)):
+        pa, qa = corners_a[i], corners_a[(i + 1) % len(corners_a)]
+        for j in range(len(corners_b)):
+            pb, qb = corners_b[j], corners_b[(j + 1) % len(corners_b)]
+            da, db = qa - pa, qb - pb
+            cosine = float(np.dot(da, db) / (np.linalg.norm(da) * np.linalg.norm(db)))
+            if cosine > -math.cos(math.radians(10)):
+                continue
+            (p, q), (r, t) = ((pa, qa), (pb, qb)) if np.linalg.norm(da) <= np.linalg.norm(db) else ((pb, qb), (pa, qa))
+            along = t - r
+            length = float(np.linalg.norm(along))
+            unit = along / length
+            points = p + np.linspace(0.0, 1.0, samples)[:, None] * (q - p)
+            offsets = points - r
+            beside = (offsets @ unit >= 0) & (offsets @ unit <= length)
+            gaps = np.abs(offsets @ np.array([-unit[1], unit[0]]))
+            share = float((beside & (gaps < gap)).mean())
+            if share > best_share:
+                best_share, best_gap = share, float(np.median(gaps[beside])) if beside.any() else math.inf
+    return best_share, best_gap

@@ -32,7 +32,7 @@ from ive.tools.skills import (
     ToolSpec,
     format_skills,
 )
-from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, Offset, OnTop, Tool, ToolBox
+from ive.tools.tool import AtPoint, Beside, Cleared, Effect, InPlace, Offset, OnTop, Tool, ToolBox, Touching
 from ive.world import DIRECTIONS
 
 __all__ = [
@@ -72,6 +72,7 @@ __all__ = [
     "ToolBox",
     "ToolRegistry",
     "ToolSpec",
+    "Touching",
     "format_skills",
     "known_tools",
     "parse_skills",

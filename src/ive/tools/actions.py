@@ -76,7 +76,7 @@ class ActionTools:
             return plan
         moved = before.objects[skill.obj]
         pick = moved.pick_point
-        rotation = self.tools.tool(skill).rotation(skill)
+        rotation = plan.rotation if plan.rotation is not None else self.tools.tool(skill).rotation(skill)
         cup = cup_point(plan.xy, pick[:2], moved.mask_midpoint, rotation)
         try:
             result = self.robot.pick_place(pick[:2], cup, rotation)

@@ -27,8 +27,9 @@ ANGLE_TOLERANCE = math.radians(4.0)
 CONTACT_TOLERANCE = 0.004
 """Edges closer than this (m) touch: about one top-camera pixel of slack either side."""
 
-STANDOFF = 0.0015
-"""How far (m) the placed edge is held off the target's, so the pieces meet instead of interpenetrating."""
+STANDOFF = 0.003
+"""How far (m) the placed edge is held off the target's: a piece comes down a little off its plan, and one
+held closer catches the target's edge and turns as it lands (chosen on development layouts, seeds 100-129)."""
 
 OVERLAP_WEIGHT = 1 / 0.004
 """Metres of contact one square metre of overlap costs: a 4 mm strip of overlap cancels its length in contact."""

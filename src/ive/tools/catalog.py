@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 
 from ive.registry import Registry
+from ive.tools.align import AlignTool
 from ive.tools.arrange import ArrangeTool
 from ive.tools.grid import GridTool
 from ive.tools.relation import RelationTool
@@ -34,6 +35,7 @@ TOOLS.register("relation", lambda workspace: RelationTool())
 TOOLS.register("grid", lambda workspace: GridTool(workspace))
 TOOLS.register("arrange", lambda workspace: ArrangeTool())
 TOOLS.register("rotate", lambda workspace: RotateTool())
+TOOLS.register("align", lambda workspace: AlignTool())
 
 PAPER_TOOLS = ("relation", "grid", "arrange")
 """The paper's Action Types: relation-based placement, region-based placement and the arranger."""

@@ -58,6 +58,13 @@ class Offset:
 
 
 @dataclass(frozen=True)
+class Touching:
+    """The object ends on the table against `target`, an edge of one flush with an edge of the other."""
+
+    target: str
+
+
+@dataclass(frozen=True)
 class Cleared:
     """The object ends alone on free table, away from the others (where exactly is not known ahead)."""
 
@@ -67,7 +74,7 @@ class InPlace:
     """The object stays where it is (turned, say): its place in the scene graph is unchanged."""
 
 
-Effect = OnTop | Beside | AtPoint | Offset | Cleared | InPlace
+Effect = OnTop | Beside | Touching | AtPoint | Offset | Cleared | InPlace
 """Where a skill means to put the object it moves, in the agent's own terms (no ground truth)."""
 
 
