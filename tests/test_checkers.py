@@ -28,7 +28,7 @@ from ive.tools import DEFAULT_TOOLS, InPlace, ObjectParam, RotateTool, Skill, To
 # --- tools ---------------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["relation", "grid", "arrange", "rotate"])
+@pytest.mark.parametrize("name", ["relation", "grid", "arrange", "rotate", "align"])
 def test_every_built_in_tool_passes_and_executes_in_the_simulator(name, vima5):
     check_tool(tool_box([name]).tools[0], vima5, executions=2)
 

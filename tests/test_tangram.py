@@ -13,13 +13,24 @@ from typer.testing import CliRunner
 from ive.cli import app
 from ive.perception import perceive
 from ive.perception.polygons import edges, outline
+from ive.scene.graph import STACKED_ON
 from ive.sim import SHAPES, TabletopEnv
+from ive.sim.oracle import Contact, evaluation_graph, oracles_for
 from ive.sim.scene import ObjectSpec, SceneError, choose_objects, register_preset
 from ive.sim.shapes import register_shape, shape_geometry
-from ive.sim.tangram import HEIGHT, SIDE, TANGRAM_SET, flush_contact, piece_polygon, tangram_polygons
+from ive.sim.tangram import (
+    HEIGHT,
+    SIDE,
+    TANGRAM_SET,
+    flush_contact,
+    piece_kind,
+    piece_polygon,
+    tangram_polygons,
+)
 from ive.testing import check_robot, check_tool
 from ive.tools import ActionTools, FailureKind, ToolBox, tool_box
 from ive.tools.align import AlignTool
+from ive.world import ObjectPose
 
 
 @pytest.fixture
@@ -146,3 +157,65 @@ def test_a_models_align_skill_is_parsed_by_the_tool_box_that_holds_the_tool(tang
     parsed = box.parse("align(red large triangle, purple square)\nalign(red large triangle)", tangram.objects)
     assert [str(s) for s in parsed.skills] == ["align(red large triangle, purple square)"]
     assert len(parsed.errors) == 1
+
+
+# --- the tangram's evaluation oracles ---------------------------------------------------------------------------
+
+
+def _pose(kind: str, x: float, y: float, yaw: float = 0.0, z: float = HEIGHT / 2) -> ObjectPose:
+    """A ground-truth pose of a piece lying at (x, y) turned by `yaw`, with its extents."""
+    polygon = tangram_polygons()[kind]
+    body = polygon - (polygon.max(axis=0) + polygon.min(axis=0)) / 2
+    c, s = math.cos(yaw), math.sin(yaw)
+    corners = body @ np.array([[c, s], [-s, c]]) + (x, y)
+    (x0, y0), (x1, y1) = corners.min(axis=0), corners.max(axis=0)
+    quaternion = (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    return ObjectPose((x, y, z), quaternion, (x0, y0, z - HEIGHT / 2), (x1, y1, z + HEIGHT / 2))
+
+
+def _pair(a: str, pa: ObjectPose, b: str, pb: ObjectPose, oracle: str = "tangram") -> str | None:
+    edge = evaluation_graph({a: pa, b: pb}, (), oracle).relation_between(a, b)
+    return None if edge is None else edge.relation
+
+
+def test_two_small_triangles_hypotenuse_to_hypotenuse_are_a_long_long_contact():
+    kind = "small triangle"
+    # the second turned half a turn and moved so the two make a square, a 2 mm gap between them
+    first = _pose(kind, 0.5, 0.0)
+    polygon = piece_polygon(kind, first.position, first.orientation)
+    hypotenuse = edges(polygon)[1]
+    normal = np.asarray(hypotenuse.outward)
+    centre = np.asarray(first.position[:2])
+    mirrored = 2 * np.asarray(hypotenuse.midpoint) - centre + 0.002 * normal
+    second = _pose(kind, *mirrored, yaw=math.pi)
+    assert _pair("red small triangle", first, "blue small triangle", second) == "Long-Long Flush Contact"
+    assert _pair("red small triangle", first, "blue small triangle", second, "tangram-contact") == "Edge Contact"
+    assert _pair("red small triangle", first, "blue small triangle", second, "coarse") == "Near"
+    direction = np.subtract(hypotenuse.end, hypotenuse.start) / hypotenuse.length
+    slid = _pose(kind, *(mirrored + 0.03 * direction), yaw=math.pi)
+    assert _pair("red small triangle", first, "blue small triangle", slid) == "Long-Long Offset Contact"
+    apart = _pose(kind, *(mirrored + 0.01 * normal), yaw=math.pi)
+    assert _pair("red small triangle", first, "blue small triangle", apart) is None
+
+
+def test_a_square_against_a_large_triangles_leg_is_a_short_short_contact_and_a_stack_stays_stacked_on():
+    square = _pose("square", 0.5, 0.0)
+    side = edges(tangram_polygons()["square"])[0].length
+    box = np.ptp(tangram_polygons()["large triangle"], axis=0)
+    # the large triangle's legs run along +x and +y from its right angle: its x-leg 2 mm above the square's top
+    large = _pose("large triangle", 0.5 - side / 2 + box[0] / 2, side / 2 + 0.002 + box[1] / 2)
+    relation = _pair("purple square", square, "red large triangle", large)
+    assert relation == "Short-Short Flush Contact"  # a leg of each, their left ends together
+    on_top = _pose("square", 0.5, 0.0, z=HEIGHT * 1.5)
+    stacked = evaluation_graph(
+        {"purple square": on_top, "red large triangle": _pose("large triangle", 0.5, 0.0)},
+        [Contact("purple square", "red large triangle", (0.5, 0.0, HEIGHT), (0.0, 0.0, 1.0))],
+        "tangram",
+    )
+    assert stacked.relation_between("purple square", "red large triangle").relation == STACKED_ON
+
+
+def test_the_tangram_oracles_apply_to_tangram_scenes_only():
+    assert {"tangram", "tangram-contact"} <= set(oracles_for(TabletopEnv(preset="tangram", seed=0).objects))
+    assert not {"tangram", "tangram-contact"} & set(oracles_for(["yellow block", "white heart"]))
+    assert piece_kind("red large triangle") == "large triangle" and piece_kind("red triangle") is None

@@ -888,7 +888,7 @@ def runs_evaluate(
     run_dir: Annotated[Path, typer.Argument(help="A run directory written by `ive explore` (finished or not).")],
     oracle: Annotated[
         list[str] | None,
-        typer.Option(help="Oracle to evaluate under (repeat it; default: every one of ive.sim.oracle.ORACLES)."),
+        typer.Option(help="Oracle to evaluate under (repeat it; default: every one that applies to the run's scene)."),
     ] = None,
     empowerment_states: Annotated[
         int, typer.Option(help="Visited states to estimate sampled empowerment from (0 skips it).")

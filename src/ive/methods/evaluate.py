@@ -70,6 +70,11 @@ class LoggedRun:
             raise EvaluationError(f"{out} holds no interactions yet: nothing to evaluate")
         return cls(out, config, episodes, steps)
 
+    @property
+    def objects(self) -> tuple[str, ...]:
+        """The objects of the run's scene (those of its first episode)."""
+        return tuple(self.episodes[0].poses) if self.episodes else ()
+
     def states(self) -> Iterator[tuple[int, int, dict[str, PoseRecord]]]:
         """(episode, step or -1 for the episode start, poses) of every logged state, in run order."""
         starts = {e.episode: e for e in self.episodes}
@@ -126,12 +131,13 @@ def _graphs(world: GroundTruth, oracles: Sequence[str]) -> dict[str, SceneGraph]
 def oracle_metrics(
     run: LoggedRun, oracles: Sequence[str] | None = None, world: GroundTruth | None = None
 ) -> dict[str, dict[str, Any]]:
-    """The run's metrics under each oracle (default: all of `ive.sim.oracle.ORACLES`), recomputed from its
+    """The run's metrics under each oracle (default: every one of `ive.sim.oracle.ORACLES` that applies to its
+    scene, `oracles_for`), recomputed from its
     logged states: unique scene graphs, growth curve, state entropy and its curve, information gain and
     the count-based empowerment, as metrics.json has them for the run's own oracle."""
-    from ive.sim.oracle import ORACLES
+    from ive.sim.oracle import oracles_for
 
-    names = list(oracles or ORACLES)
+    names = list(oracles or oracles_for(run.objects))
     graphs: dict[str, dict[tuple[int, int], SceneGraph]] = {name: {} for name in names}
     with StateRestorer(run, world) as restorer:
         for episode, step, poses in run.states():
@@ -187,10 +193,10 @@ def sampled_empowerment(
     """Empowerment by sampling: `states` visited states (uniform, seeded), `skills` skills from each (the
     shared draw), the capacity of each state's empirical channel, averaged; under each oracle. With K
     skills whose outcomes all differ a state scores log K; one where nothing moves, 0."""
-    from ive.sim.oracle import ORACLES
+    from ive.sim.oracle import oracles_for
     from ive.tools import DEFAULT_TOOLS
 
-    names = list(oracles or ORACLES)
+    names = list(oracles or oracles_for(run.objects))
     visited = list(run.states())
     rng = np.random.default_rng([seed, 20251])
     chosen = sorted(rng.choice(len(visited), size=min(states, len(visited)), replace=False))

@@ -31,6 +31,10 @@ name           relations besides Stacked On
 ``direction8`` the direction under 8 cm (what runs recorded as ``fine`` before these oracles)
 =============  ===============================================================================
 
+The tangram's two (``tangram``: edge contacts with their sides, flush or offset; ``tangram-contact``: edge
+contact only) are registered by `ive.sim.tangram` and apply only to scenes with tangram pieces
+(`Oracle.applies_to`, `oracles_for`).
+
 How the thresholds change the counts is measured in BENCHMARKS.md (`benchmarks/bench_explore.py`
 prints unique graphs per method under every oracle); the default 2 cm was chosen, against the
 random tool selector only, so that it finds about the paper's 72 unique graphs.
@@ -108,6 +112,11 @@ class Oracle:
         names = [f"{d} {_class_label(c)}" for d in DIRECTIONS for c in self.distance_classes]
         return RelationVocabulary(names=(STACKED_ON, *names), symmetric=frozenset())
 
+    def applies_to(self, objects: Iterable[str]) -> bool:
+        """Whether this oracle is worth evaluating a scene of these objects under (a task's own oracle, say the
+        tangram's, says no for other scenes); runs are evaluated under every oracle that applies."""
+        return True
+
     def relation(self, a: str, pa: ObjectPose, b: str, pb: ObjectPose, touching: bool) -> Relation | None:
         """The relation between a and b, if any (at most one per pair)."""
         if touching and _supported_by(pa, pb, self.stack_min_lift):
@@ -159,6 +168,12 @@ for _oracle in (
     ORACLES.register(_oracle.name, _oracle)
 
 DEFAULT_ORACLE = "coarse"
+
+
+def oracles_for(objects: Iterable[str]) -> list[str]:
+    """The names of the oracles that apply to a scene of `objects`, in registration order."""
+    names = list(objects)
+    return [name for name, oracle in ORACLES.items() if oracle.applies_to(names)]
 
 
 def oracle_named(name: str | Oracle) -> Oracle:

@@ -11,10 +11,15 @@ are `HEIGHT` thick; the preset's layouts are seeded like every scene's, each pie
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
+from ive.scene.graph import NEAR, STACKED_ON, Relation, RelationVocabulary
+from ive.world import ObjectPose
+
+from .oracle import Oracle, register_oracle
 from .scene import ObjectSpec, register_preset
 from .shapes import Piece, flat_prism, register_shape
 
@@ -68,9 +73,8 @@ def _register() -> None:
         register_shape(kind, _prism_of(polygon), f"tangram piece, {HEIGHT * 100:g} cm thick")
     objects = [ObjectSpec(kind, colour) for kind, colour in zip(TANGRAM_SET, TANGRAM_COLOURS, strict=True)]
     register_preset("tangram", objects, f"the seven tangram pieces of a {SIDE * 100:g} cm square")
-
-
-_register()
+    register_oracle(TangramOracle("tangram"))
+    register_oracle(TangramOracle("tangram-contact", sides=False))
 
 
 # --- ground truth, for evaluation only ------------------------------------------------------------------------
@@ -87,11 +91,22 @@ def piece_polygon(kind: str, position: tuple[float, float, float], orientation: 
     return body @ np.array([[c, s], [-s, c]]) + np.asarray(position[:2])
 
 
-def flush_contact(a: np.ndarray, b: np.ndarray, gap: float = 0.005, samples: int = 50) -> tuple[float, float]:
-    """How flush two pieces lie: over their pairs of facing edges (anti-parallel within 10 degrees), the largest
-    share of the shorter edge of a pair that lies within `gap` (m) of the other edge, beside it; and the median
-    gap (m) along that share's pair (inf when no edges face each other)."""
-    best_share, best_gap = 0.0, math.inf
+@dataclass(frozen=True)
+class FacingEdges:
+    """The pair of edges along which two pieces lie closest: `first` of piece a, `second` of piece b (indices
+    into their polygons), the share of the shorter edge within the gap, and the median gap (m) along it."""
+
+    first: int
+    second: int
+    share: float
+    gap: float
+
+
+def facing_edges(a: np.ndarray, b: np.ndarray, gap: float = 0.005, samples: int = 50) -> FacingEdges | None:
+    """Over the pairs of edges of two pieces that face each other (anti-parallel within 10 degrees), the one
+    whose shorter edge lies within `gap` (m) of the other, beside it, along the largest share; None when no
+    point of any pair does."""
+    best: FacingEdges | None = None
     corners_a, corners_b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     for i in range(len(corners_a)):
         pa, qa = corners_a[i], corners_a[(i + 1) % len(corners_a)]
@@ -102,14 +117,91 @@ def flush_contact(a: np.ndarray, b: np.ndarray, gap: float = 0.005, samples: int
             if cosine > -math.cos(math.radians(10)):
                 continue
             (p, q), (r, t) = ((pa, qa), (pb, qb)) if np.linalg.norm(da) <= np.linalg.norm(db) else ((pb, qb), (pa, qa))
-            along = t - r
-            length = float(np.linalg.norm(along))
-            unit = along / length
-            points = p + np.linspace(0.0, 1.0, samples)[:, None] * (q - p)
-            offsets = points - r
+            length = float(np.linalg.norm(t - r))
+            unit = (t - r) / length
+            offsets = p + np.linspace(0.0, 1.0, samples)[:, None] * (q - p) - r
             beside = (offsets @ unit >= 0) & (offsets @ unit <= length)
             gaps = np.abs(offsets @ np.array([-unit[1], unit[0]]))
             share = float((beside & (gaps < gap)).mean())
-            if share > best_share:
-                best_share, best_gap = share, float(np.median(gaps[beside])) if beside.any() else math.inf
-    return best_share, best_gap
+            if share > 0 and (best is None or share > best.share):
+                best = FacingEdges(i, j, share, float(np.median(gaps[beside])))
+    return best
+
+
+def flush_contact(a: np.ndarray, b: np.ndarray, gap: float = 0.005) -> tuple[float, float]:
+    """How flush two pieces lie: the largest share of the shorter of two facing edges within `gap` (m) of the
+    other (`facing_edges`), and the median gap along it (0 and inf when no edges face each other)."""
+    facing = facing_edges(a, b, gap)
+    return (facing.share, facing.gap) if facing is not None else (0.0, math.inf)
+
+
+# --- the tangram's evaluation oracles --------------------------------------------------------------------------
+
+EDGE_CONTACT = "Edge Contact"
+SIDES = ("Long", "Short")
+FITS = ("Flush", "Offset")
+
+
+def piece_kind(name: str) -> str | None:
+    """The tangram kind an object's name ends with (``"red large triangle"`` -> ``"large triangle"``), or None."""
+    return next((kind for kind in tangram_polygons() if name == kind or name.endswith(" " + kind)), None)
+
+
+def side_name(polygon: np.ndarray, edge: int) -> str:
+    """``Long`` for a piece's longest sides (a triangle's hypotenuse, the parallelogram's long pair), else
+    ``Short`` (every side of the square)."""
+    lengths = [float(np.linalg.norm(np.roll(polygon, -1, axis=0)[i] - polygon[i])) for i in range(len(polygon))]
+    longest = max(lengths)
+    return "Long" if lengths[edge] > longest - 1e-6 and min(lengths) < longest - 1e-3 else "Short"
+
+
+@dataclass(frozen=True)
+class TangramOracle(Oracle):
+    """Stacked On, and for two tangram pieces lying side by side an edge contact: facing edges within
+    `contact_gap` of each other along `contact_share` of the shorter edge. With `sides`, the contact names
+    each piece's side (``Long`` or ``Short``) and whether an end of one edge meets an end of the other within
+    `corner_gap` (``Flush``) or neither does (``Offset``): ``Long-Short Flush Contact``. Pairs that are not
+    two pieces relate as the `near_gap` oracle's. Computed from ground-truth poses, never from images."""
+
+    near_gap: float | None = 0.02
+    sides: bool = True
+    contact_gap: float = 0.005
+    contact_share: float = 0.5
+    corner_gap: float = 0.01
+
+    @property
+    def description(self) -> str:
+        kinds = "its sides (long, short) and flush or offset" if self.sides else "contact only"
+        return f"Stacked On; tangram edge contact under {self.contact_gap * 1000:g} mm, {kinds}"
+
+    @property
+    def vocabulary(self) -> RelationVocabulary:
+        if not self.sides:
+            return RelationVocabulary((STACKED_ON, NEAR, EDGE_CONTACT), frozenset({NEAR, EDGE_CONTACT}))
+        names = [f"{a}-{b} {fit} Contact" for a in SIDES for b in SIDES for fit in FITS]
+        symmetric = {f"{side}-{side} {fit} Contact" for side in SIDES for fit in FITS}
+        return RelationVocabulary((STACKED_ON, NEAR, *names), frozenset({NEAR, *symmetric}))
+
+    def applies_to(self, objects: Iterable[str]) -> bool:
+        return any(piece_kind(name) is not None for name in objects)
+
+    def relation(self, a: str, pa: ObjectPose, b: str, pb: ObjectPose, touching: bool) -> Relation | None:
+        kind_a, kind_b = piece_kind(a), piece_kind(b)
+        base = super().relation(a, pa, b, pb, touching)
+        if kind_a is None or kind_b is None or (base is not None and base.relation == STACKED_ON):
+            return base
+        polygon_a = piece_polygon(kind_a, pa.position, pa.orientation)
+        polygon_b = piece_polygon(kind_b, pb.position, pb.orientation)
+        facing = facing_edges(polygon_a, polygon_b, self.contact_gap)
+        if facing is None or facing.share < self.contact_share:
+            return None
+        if not self.sides:
+            return Relation(a, EDGE_CONTACT, b)
+        ends_a = polygon_a[[facing.first, (facing.first + 1) % len(polygon_a)]]
+        ends_b = polygon_b[[facing.second, (facing.second + 1) % len(polygon_b)]]
+        meets = min(math.dist(p, q) for p in ends_a for q in ends_b) < self.corner_gap
+        sides = f"{side_name(polygon_a, facing.first)}-{side_name(polygon_b, facing.second)}"
+        return Relation(a, f"{sides} {FITS[0] if meets else FITS[1]} Contact", b)
+
+
+_register()
