@@ -112,7 +112,8 @@ class Tool(ABC):
         message is a `FailureKind.MISPLACED`)."""
 
     def rotation(self, skill: Skill) -> float:
-        """How far (rad, about z, counter-clockwise seen from above) the object is turned on the way."""
+        """How far (rad, about z, counter-clockwise seen from above) the object is turned on the way; a plan that
+        chooses the turn from what it sees (the edge alignment's) sets `DropPoint.rotation` instead."""
         return 0.0
 
     # --- imagining -----------------------------------------------------------------------------------
