@@ -219,3 +219,35 @@ def test_the_tangram_oracles_apply_to_tangram_scenes_only():
     assert {"tangram", "tangram-contact"} <= set(oracles_for(TabletopEnv(preset="tangram", seed=0).objects))
     assert not {"tangram", "tangram-contact"} & set(oracles_for(["yellow block", "white heart"]))
     assert piece_kind("red large triangle") == "large triangle" and piece_kind("red triangle") is None
+
+
+# --- a model's align skill ---------------------------------------------------------------------------------------
+
+ALIGN_REPLY = """<start_scratch_pad>
+The large triangle's leg against the square's side is a contact not seen yet.
+<end_scratch_pad>
+<start_desired_scene_graph>
+Nodes: red large triangle, purple square
+Relations: <red large triangle, Near, purple square>
+<end_desired_scene_graph>
+<start_action_sequence>
+align(red large triangle, purple square)
+<end_action_sequence>"""
+
+
+def test_a_models_recorded_align_reply_is_parsed_shown_in_its_prompt_and_run(tangram):
+    from ive.agent import ExplorerContext, VLMExplorer
+    from ive.perception import describe_relations
+    from ive.testing import ScriptedChatModel
+
+    box = tool_box(["relation", "grid", "arrange", "align"], tangram.workspace)
+    model = ScriptedChatModel([ALIGN_REPLY])
+    observation = tangram.observe()
+    explorer = VLMExplorer(model, tangram.objects, tools=box)
+    seen = describe_relations(observation, workspace=tangram.workspace)
+    proposal = explorer.propose(ExplorerContext(seen, observation))
+    assert [str(s) for s in proposal.skills] == ["align(red large triangle, purple square)"]
+    prompt = model.requests[0].messages[0].text
+    assert "`align(obj_a, obj_b)`" in prompt and "flush against an edge of obj_b" in prompt
+    outcome = ActionTools(tangram, tangram.workspace, seed=0, tools=box).execute(proposal.skills[0])
+    assert outcome.result is not None and outcome.result.picked == "red large triangle"
