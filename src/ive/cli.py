@@ -87,7 +87,10 @@ def explore(
             help="Interaction budget: one interaction is one attempted skill (1-1,000,000).", metavar="INTEGER"
         ),
     ] = "30",
-    preset: Annotated[str | None, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Scene preset: one of `ive list presets` (vima5, vima4, tangram), or 'none': random."),
+    ] = "vima5",
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
     seed: Annotated[int, typer.Option(help="Seeds scene layouts, the agent and the tools.")] = 0,
     world: Annotated[
@@ -591,7 +594,9 @@ def compare(
     ] = "ive,random",
     seeds: Annotated[str, typer.Option(help="A count (3: seeds 0-2), a list (0,4,7) or a range (5-9).")] = "3",
     steps: Annotated[int, typer.Option(help="Interactions per run (the paper: 400 for vima5, 250 for vima4).")] = 400,
-    preset: Annotated[str, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
+    preset: Annotated[
+        str, typer.Option(help="Scene preset: one of `ive list presets` (vima5, vima4, tangram), or 'none': random.")
+    ] = "vima5",
     workers: Annotated[int, typer.Option(help="Runs in parallel in local processes (0: one by one in this one).")] = 2,
     ray: Annotated[
         bool, typer.Option("--ray", help="Run the jobs as Ray tasks (extra 'ray'): local, or at --ray-address.")
@@ -932,7 +937,7 @@ def runs_evaluate(
 @sim_app.command("snapshot")
 def sim_snapshot(
     out: Annotated[Path, typer.Option(help="Directory for the PNG files.")] = Path("snapshot"),
-    preset: Annotated[str, typer.Option(help="Scene preset (vima5, vima4).")] = "vima5",
+    preset: Annotated[str, typer.Option(help="Scene preset, one of `ive list presets`.")] = "vima5",
     seed: Annotated[int, typer.Option(help="Layout seed.")] = 0,
 ) -> None:
     """Save the top and front views (and the labelled grid overlay) of a scene as PNG."""

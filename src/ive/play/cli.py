@@ -79,7 +79,10 @@ def play(
             metavar="HxW",
         ),
     ] = None,
-    preset: Annotated[str | None, typer.Option(help="Scene preset: vima5, vima4, or 'none' for random.")] = "vima5",
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Scene preset: one of `ive list presets` (vima5, vima4, tangram), or 'none': random."),
+    ] = "vima5",
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
     seed: Annotated[int, typer.Option(help="Seeds the scene layouts.")] = 0,
     steps: Annotated[
