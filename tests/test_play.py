@@ -620,3 +620,19 @@ def test_a_channel_is_one_per_run_directory(tmp_path: Path):
             attach_channel(tmp_path)
     finally:
         detach_channel(tmp_path)
+
+
+def test_a_tangram_session_offers_the_alignment_tool_and_runs_a_typed_align(tmp_path: Path):
+    from starlette.testclient import TestClient
+
+    out = tmp_path / "tangram"
+    tools = ("relation", "grid", "arrange", "align")
+    with start(out, preset="tangram", tools=tools, shown="demo") as session:
+        client = TestClient(create_app(out, session), base_url="http://127.0.0.1:8765")
+        info = client.get("/api/info").json()
+        assert "align" in json.dumps(info) and "red large triangle" in info["objects"]
+        reply = session.channel.submit("align(green medium triangle, yellow small triangle)")
+        assert reply.accepted, reply.errors
+        client.app.state.play.close()
+    steps, *_ = stored(out)
+    assert steps[-1].skill == "align(green medium triangle, yellow small triangle)" and steps[-1].succeeded

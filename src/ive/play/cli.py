@@ -84,6 +84,13 @@ def play(
         typer.Option(help="Scene preset: one of `ive list presets` (vima5, vima4, tangram), or 'none': random."),
     ] = "vima5",
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (no preset), 3-8.")] = 5,
+    tools: Annotated[
+        str | None,
+        typer.Option(
+            help="Novice and expert: the action tools offered, comma-separated (`ive list tools`; default: the "
+            "paper's relation,grid,arrange; the tangram's edge alignment is align)."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the scene layouts.")] = 0,
     steps: Annotated[
         int, typer.Option(help="The interaction budget: at most this many (finish on the page at any time).")
@@ -136,7 +143,9 @@ def play(
             if mode not in HUMAN_MODES:
                 raise ConfigError(f"--mode must be one of {', '.join(HUMAN_MODES)}; got {mode!r}")
             who = participant if participant is not None else new_participant()
-            knobs = {"image_size": parse_image_size(image_size)} if image_size is not None else {}
+            knobs: dict[str, object] = {"image_size": parse_image_size(image_size)} if image_size is not None else {}
+            if tools is not None:
+                knobs["tools"] = tuple(t.strip() for t in tools.split(",") if t.strip())
             config = config_for(
                 f"human-{mode}",
                 preset=None if preset in (None, "none") else preset,
