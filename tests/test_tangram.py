@@ -4,6 +4,7 @@ seams it is built through (`register_shape`, `register_preset`, `ive list`)."""
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pybullet
@@ -251,3 +252,20 @@ def test_a_models_recorded_align_reply_is_parsed_shown_in_its_prompt_and_run(tan
     assert "`align(obj_a, obj_b)`" in prompt and "flush against an edge of obj_b" in prompt
     outcome = ActionTools(tangram, tangram.workspace, seed=0, tools=box).execute(proposal.skills[0])
     assert outcome.result is not None and outcome.result.picked == "red large triangle"
+
+
+@pytest.mark.slow
+def test_a_tangram_run_is_evaluated_reported_and_exported(finished_run, tmp_path):
+    pytest.importorskip("pyarrow", reason="ive export needs the export extra")
+    run = tmp_path / "run"  # a copy: the report is written into the run directory
+    tools = ("relation", "grid", "arrange", "align")
+    shutil.copytree(finished_run("random", preset="tangram", tools=tools, steps=8), run)
+    runner = CliRunner()
+    evaluated = runner.invoke(app, ["runs", "evaluate", str(run)])
+    assert evaluated.exit_code == 0, evaluated.output
+    assert "| tangram |" in evaluated.output and "| tangram-contact |" in evaluated.output
+    reported = runner.invoke(app, ["report", str(run)])
+    assert reported.exit_code == 0 and (run / "report.html").is_file()
+    exported = runner.invoke(app, ["export", str(run), "--out", str(tmp_path / "lerobot")])
+    assert exported.exit_code == 0, exported.output
+    assert (tmp_path / "lerobot" / "meta" / "info.json").is_file()
