@@ -23,7 +23,9 @@ import pytest
 from ive.testing import FakeOpenAIServer
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-MODULES = {"tool": "my_shift", "backend": "my_backends", "robot": "my_worlds", "method": "my_stacker"}
+MODULES = {
+    "tool": "my_shift", "backend": "my_backends", "robot": "my_worlds", "method": "my_stacker", "scene": "my_scene",
+}  # fmt: skip
 OBJECTS = ("blue ring", "green star", "red round", "white heart", "yellow block")  # the vima5 preset
 CLI = "import sys; from ive.cli import app; sys.argv[0] = 'ive'; app()"
 
@@ -64,7 +66,7 @@ def skills_of(out: Path) -> list[str]:
         return [row[0] for row in db.execute("SELECT skill FROM steps ORDER BY step")]
 
 
-def test_the_readme_has_the_four_recipes_and_each_compiles() -> None:
+def test_the_readme_has_the_five_recipes_and_each_compiles() -> None:
     found = recipes()
     assert sorted(found) == sorted(MODULES)
     for name, code in found.items():
@@ -425,3 +427,20 @@ def test_a_methods_own_typed_knob_is_a_flag_of_explore_and_compare(plugins: Path
     none = run(plugins, "my_stacker", "compare", "--methods", "random,ive", "--seeds", "1", "--steps", "2",
                "--max-height", "2", "--out", str(tmp_path / "none"))  # fmt: skip
     assert none.returncode == 2 and "--max-height applies to none of the methods random, ive" in none.stderr
+
+
+# --- a scene ------------------------------------------------------------------------------------
+
+
+def test_a_scene_of_ones_own_is_explored_by_its_preset_and_listed_as_the_plugins(plugins: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    ok(run(plugins, "my_scene", "explore", "--preset", "dominoes", "--steps", "4", "--no-frames", "--out", str(out)))
+    assert json.loads((out / "config.json").read_text())["world"]["preset"] == "dominoes"
+    assert len(skills_of(out)) == 4
+    assert all("domino" in skill for skill in skills_of(out))
+    listed = ok(run(plugins, "my_scene", "list", "presets", "--json")).stdout
+    entries = {e["name"]: e for e in map(json.loads, listed.splitlines())}
+    assert "my_scene" in entries["dominoes"]["origin"] and entries["dominoes"]["doc"] == "four dominoes"
+    unknown = run(plugins, None, "explore", "--preset", "dominoes", "--steps", "4", "--out", str(tmp_path / "no"))
+    assert unknown.returncode != 0 and "dominoes" in unknown.stdout + unknown.stderr
+    assert "Traceback" not in unknown.stdout + unknown.stderr
