@@ -155,6 +155,6 @@ def best_alignment(
     source: np.ndarray, target: np.ndarray, obstacles: Sequence[np.ndarray] = (), jitter: Sequence[float] = JITTER
 ) -> Alignment | None:
     """The highest-scoring placement, or None when no candidate makes contact without covering a piece."""
-    for candidate in alignments(source, target, obstacles, jitter):
-        return candidate if candidate.contact > 0 and candidate.score > 0 else None
-    return None
+    found = alignments(source, target, obstacles, jitter)
+    best = found[0] if found else None
+    return best if best is not None and best.contact > 0 and best.score > 0 else None
