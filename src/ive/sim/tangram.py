@@ -1,5 +1,8 @@
-"""The tangram (the paper's second kind of scene): the seven classic pieces as thin coloured prisms, and the
-``tangram`` preset, registered through the seams a plugin uses (`register_shape`, `register_preset`).
+"""The tangram (the paper's second kind of scene): the seven classic pieces as thin coloured prisms, the
+``tangram`` preset and its two evaluation oracles, registered through the seams a plugin uses
+(`register_shape`, `register_preset`, `register_oracle`). The ground-truth outlines here (`piece_polygon`,
+`facing_edges`) are for evaluation only: no agent reads them (the edge-alignment tool, `ive.tools.align`,
+plans from masks).
 
 Cut from one square of side `SIDE`: two large right isosceles triangles (hypotenuse = the side), one medium
 (hypotenuse = half the diagonal), two small (hypotenuse = half the side), a square and a parallelogram (sides
