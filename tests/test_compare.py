@@ -129,19 +129,24 @@ def test_the_table_gives_mean_and_sd_over_seeds_and_ratios_to_the_random_selecto
 @pytest.mark.slow
 def test_every_run_is_evaluated_under_every_oracle_and_the_table_says_so(comparison):
     out, result, _, _ = comparison
-    from ive.sim.oracle import ORACLES
+    from ive.sim import TabletopEnv
+    from ive.sim.oracle import ORACLES, oracles_for
 
     rows = {row["method"]: row for row in csv.DictReader((out / "table.csv").open())}
     markdown = (out / "table.md").read_text()
     assert "## Under every evaluation oracle" in markdown and "headroom taken" in markdown
-    for oracle in ORACLES:
+    with TabletopEnv(preset="vima5") as env:
+        applying = oracles_for(env.objects)
+    assert set(applying) == set(ORACLES) - {"tangram", "tangram-contact"}  # the tangram's apply to tangram scenes
+    assert "### tangram" not in markdown
+    for oracle in applying:
         assert f"### {oracle}" in markdown
         assert (out / f"growth-{oracle}.png").is_file() and (out / f"growth-{oracle}.svg").is_file()
         for method in METHODS:
             values = [metrics_of(out / method / f"seed{s}")["oracles"][oracle]["unique_scene_graphs"] for s in (0, 1)]
             assert float(rows[method][f"{oracle}_unique_scene_graphs_mean"]) == pytest.approx(statistics.mean(values))
     sampled = metrics_of(out / "ive" / "seed0")["empowerment_sampled"]
-    assert sampled["states"] == 2 and set(sampled["by_oracle"]) == set(ORACLES)
+    assert sampled["states"] == 2 and set(sampled["by_oracle"]) == set(applying)
 
 
 @pytest.mark.slow

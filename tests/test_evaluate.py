@@ -50,10 +50,11 @@ def test_runs_evaluate_writes_every_oracle_into_metrics_json(runs):
                                  "--empowerment-skills", "3"])  # fmt: skip
     assert result.exit_code == 0, result.output
     metrics = json.loads((runs["coarse"] / "metrics.json").read_text())
-    assert set(metrics["oracles"]) == set(ORACLES)
+    applying = set(ORACLES) - {"tangram", "tangram-contact"}  # a vima5 run: the tangram's oracles do not apply
+    assert set(metrics["oracles"]) == applying
     assert metrics["empowerment_sampled"]["states"] == 2 and metrics["empowerment_sampled"]["skills_per_state"] == 3
     assert metrics["interactions"] == 12  # what was there stays
-    for name in ORACLES:
+    for name in applying:
         assert f"| {name} | {metrics['oracles'][name]['unique_scene_graphs']} |" in result.output
     bad = runner.invoke(app, ["runs", "evaluate", str(runs["coarse"]), "--oracle", "finest"])
     assert bad.exit_code == 2 and "unknown oracle 'finest'" in bad.output
