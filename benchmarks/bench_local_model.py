@@ -32,7 +32,6 @@ from ive.methods.evaluate import evaluate
 from ive.runs.recorder import STORE_FILE
 from ive.runs.store import RunStore
 from ive.runs.summary import read_metrics
-from ive.sim.oracle import ORACLES
 
 MODEL = "llamacpp:gemma3-270m"
 RUNS = {
@@ -119,12 +118,13 @@ def main() -> None:
         metrics = read_metrics(target) or {}
         results[name] = (oracles, model_figures(target), metrics)
     random_oracles = results["random"][0]
+    names_evaluated = list(random_oracles)  # every oracle that applies to vima5
     print(f"\nvima5, seed {args.seed}, {args.steps} interactions asked; unique evaluation scene graphs per oracle:")
-    print(f"{'run':<8} {'done':>5} " + " ".join(f"{o:>10}" for o in ORACLES) + "   (random at the same count)")
+    print(f"{'run':<8} {'done':>5} " + " ".join(f"{o:>10}" for o in names_evaluated) + "   (random at the same count)")
     for name, (oracles, figures, _) in results.items():
         done = figures["interactions"]
         cells = []
-        for oracle in ORACLES:
+        for oracle in names_evaluated:
             mine = oracles[oracle]["unique_scene_graphs"]
             theirs = growth_at(random_oracles[oracle]["growth_curve"], done)
             cells.append(f"{mine:>5} ({theirs if theirs is not None else '-':>3})")
