@@ -21,7 +21,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from ive.downstream import StageProgress
+from ive.downstream import DownstreamError, StageProgress
 from ive.downstream.protocol import ProtocolConfig, run_protocol
 
 
@@ -77,7 +77,11 @@ def main() -> None:
         changes["bc"] = replace(config.bc, learners=tuple(args.learners.split(",")))
     config = replace(config, **{k: v for k, v in changes.items() if v is not None})
     clock, cpu = time.perf_counter(), cpu_seconds()
-    result = run_protocol(config, args.out, args.runs, args.comparison, Reporter(), report_only=args.report_only)
+    try:
+        result = run_protocol(config, args.out, args.runs, args.comparison, Reporter(), report_only=args.report_only)
+    except DownstreamError as error:  # unusable input (another protocol in --out, no runs): one line, exit 2
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     wall, used = time.perf_counter() - clock, cpu_seconds() - cpu
     print((result.out / "downstream.md").read_text())
     stages = ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items())
