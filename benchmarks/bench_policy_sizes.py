@@ -4,6 +4,8 @@ validation goals only (reserved layouts that no reported test uses), with the CP
 
     python benchmarks/bench_policy_sizes.py --protocol bench-downstream                  # after bench_downstream
     python benchmarks/bench_policy_sizes.py --protocol bench-downstream --learner diffusion --steps 1000,2000
+    python benchmarks/bench_policy_sizes.py --protocol bench-downstream --learner diffusion --steps 2000 \
+        --data control-seed0 --unet 32,64,128                                          # a narrower UNet
 
 Reads OUT/tests/goals/validation.pkl and OUT/data/maps/*.npz written by `ive downstream run`; writes nothing but
 its checkpoints (under --scratch). Needs the extra `learn`.
@@ -36,6 +38,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--data", default="control-seed0,ive-seed0,random-seed0", help="maps under OUT/data/maps")
     parser.add_argument("--trials", type=int, default=1)
     parser.add_argument("--sample", choices=("both", "yes", "no"), default="both", help="spatial: draw or argmax")
+    parser.add_argument("--unet", help="diffusion: the UNet's widths, e.g. 32,64,128 (default: the protocol's)")
     parser.add_argument("--scratch", type=Path, help="where checkpoints go (default: a temporary directory)")
     return parser.parse_args()
 
@@ -51,6 +54,7 @@ def main() -> None:
     base = BCConfig()
     grid = TopDownGrid(base.map_size)
     print(f"validation: {len(goals.goals)} goals x {args.trials} trials on {len(goals.layouts)} reserved layouts")
+    learner = args.learner if args.learner == "spatial" or not args.unet else f"diffusion, UNet {args.unet}"
     print("| data | learner | steps | sampled | train CPU s | final loss | validation success |")
     print("|---|---|---|---|---|---|---|")
     for name in args.data.split(","):
@@ -63,14 +67,16 @@ def main() -> None:
                 modes = {"both": (True, False), "yes": (True,), "no": (False,)}[args.sample]
                 controllers = {mode: SpatialController(policy, grid, mode) for mode in modes}
             else:
-                config = replace(base, diffusion=replace(base.diffusion, train_steps=steps))
-                policy, log = train_diffusion(data, config, True, 0, scratch / f"diffusion-{name}-{steps}.ckpt")
+                widths = tuple(int(w) for w in args.unet.split(",")) if args.unet else base.diffusion.down_dims
+                config = replace(base, diffusion=replace(base.diffusion, train_steps=steps, down_dims=widths))
+                tag = "-".join(map(str, widths))
+                policy, log = train_diffusion(data, config, True, 0, scratch / f"diffusion-{name}-{steps}-{tag}.ckpt")
                 controllers = {True: DiffusionController(policy, grid)}
             cpu = time.process_time() - clock
             for sampled, controller in controllers.items():
                 rollouts = evaluate(controller, world, goals.goals, args.trials, seed=0)
                 k = sum(r.success for r in rollouts)
-                print(f"| {name} | {args.learner} | {steps} | {'yes' if sampled else 'no'} | {cpu:.0f} | "
+                print(f"| {name} | {learner} | {steps} | {'yes' if sampled else 'no'} | {cpu:.0f} | "
                       f"{log.final_loss:.3f} | {k}/{len(rollouts)} |", flush=True)  # fmt: skip
     world.close()
 
