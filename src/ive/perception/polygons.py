@@ -1,9 +1,10 @@
 """Outlines of flat pieces from their masks: the polygon an object's top view shows, and its edges.
 
 What the edge-alignment tool (the paper's tangram appendix) plans from: the outer contour of an object's
-visible mask (OpenCV's `findContours`), simplified by `approxPolyDP` to within `EPSILON` of its perimeter
-(the appendix's 0.02), its corners back-projected to the workspace frame through the same per-pixel points
-every other measurement uses. Perception only: masks and depth, never a simulator's polygons.
+visible mask (OpenCV's `findContours`), split into sides by `approxPolyDP`'s corners at `EPSILON` of its
+perimeter (the appendix's 0.02), each side a line fitted through its pixels back-projected to the workspace
+frame through the same per-pixel points every other measurement uses (`outline`). Perception only: masks and
+depth, never a simulator's polygons.
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ class Edge:
     def angle(self) -> float:
         """Its direction (rad, counter-clockwise from +x)."""
         return math.atan2(self.end[1] - self.start[1], self.end[0] - self.start[0])
+
+    @property
+    def direction(self) -> tuple[float, float]:
+        """The unit vector from `start` to `end`."""
+        return (math.cos(self.angle), math.sin(self.angle))
 
     @property
     def outward(self) -> tuple[float, float]:
@@ -113,22 +119,27 @@ def _fitted_line(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, axes[0]
 
 
+def _meeting_point(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray, parallel: float) -> np.ndarray:
+    """Where the line through `p0` along `d0` meets the one through `p1` along `d1`; `p1` when the two are
+    parallel (the cross product of their directions under `parallel`): a straight corner stays on the second."""
+    cross = d0[0] * d1[1] - d0[1] * d1[0]
+    if abs(cross) < parallel:
+        return p1
+    t = ((p1 - p0)[0] * d1[1] - (p1 - p0)[1] * d1[0]) / cross
+    return p0 + t * d0
+
+
 def grown(polygon: np.ndarray, distance: float) -> np.ndarray:
     """A convex counter-clockwise polygon with every edge moved `distance` (m) outward (negative: inward)."""
-    p = np.asarray(polygon, dtype=float)
-    sides = edges(p)
-    corners = []
-    for before, after in zip(sides[-1:] + sides[:-1], sides, strict=True):
-        a = np.asarray(before.start) + distance * np.asarray(before.outward)
-        b = np.asarray(after.start) + distance * np.asarray(after.outward)
-        da = np.subtract(before.end, before.start)
-        db = np.subtract(after.end, after.start)
-        cross = da[0] * db[1] - da[1] * db[0]
-        if abs(cross) < 1e-12:  # a straight corner: move it along the normal
-            corners.append(b)
-            continue
-        t = ((b - a)[0] * db[1] - (b - a)[1] * db[0]) / cross
-        corners.append(a + t * da)
+    sides = edges(np.asarray(polygon, dtype=float))
+    corners = [
+        _meeting_point(
+            np.asarray(before.start) + distance * np.asarray(before.outward), np.subtract(before.end, before.start),
+            np.asarray(after.start) + distance * np.asarray(after.outward), np.subtract(after.end, after.start),
+            parallel=1e-12,
+        )
+        for before, after in zip(sides[-1:] + sides[:-1], sides, strict=True)
+    ]  # fmt: skip
     return np.asarray(corners)
 
 
@@ -155,13 +166,9 @@ def outline(
         trim = len(side) // 10
         inner = side[trim : len(side) - trim] if len(side) - 2 * trim >= 2 else side
         lines.append(_fitted_line(xy[inner]))
-    polygon = []
-    for (p0, d0), (p1, d1) in zip(lines[-1:] + lines[:-1], lines, strict=True):
-        cross = d0[0] * d1[1] - d0[1] * d1[0]
-        if abs(cross) < 1e-9:  # two sides in line: keep the contour's own corner
-            polygon.append(p1)
-            continue
-        t = ((p1 - p0)[0] * d1[1] - (p1 - p0)[1] * d1[0]) / cross
-        polygon.append(p0 + t * d0)
+    polygon = [
+        _meeting_point(p0, d0, p1, d1, parallel=1e-9)
+        for (p0, d0), (p1, d1) in zip(lines[-1:] + lines[:-1], lines, strict=True)
+    ]
     ccw = counter_clockwise(np.asarray(polygon))
     return grown(ccw, pixel_pitch / 2) if pixel_pitch else ccw

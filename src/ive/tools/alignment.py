@@ -87,7 +87,7 @@ def contact_length(a: np.ndarray, b: np.ndarray, tolerance: float = CONTACT_TOLE
 
 
 def _facing_overlap(ea: Edge, eb: Edge, tolerance: float) -> float:
-    direction = np.array([math.cos(eb.angle), math.sin(eb.angle)])
+    direction = np.array(eb.direction)
     normal = np.array(eb.outward)
     origin = np.asarray(eb.start)
     ends = np.asarray([ea.start, ea.end]) - origin
@@ -128,13 +128,12 @@ def alignments(
     found = []
     for i, es in enumerate(edges(source)):
         for j, et in enumerate(edges(target)):
+            normal, direction = np.asarray(et.outward), np.asarray(et.direction)
             for anti_parallel in (True, False):
                 turn = wrap(et.angle + (math.pi if anti_parallel else 0.0) - es.angle)
                 turned = rotate(source, turn, centre)
                 moved_edge = edges(turned)[i]
                 play = abs(et.length - moved_edge.length) / 2
-                normal = np.asarray(et.outward)
-                direction = np.array([math.cos(et.angle), math.sin(et.angle)])
                 for share in jitter:
                     shift = (
                         np.asarray(et.midpoint) - np.asarray(moved_edge.midpoint)
