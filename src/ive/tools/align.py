@@ -24,6 +24,7 @@ from ive.perception.drop_points import DROP_OFFSET
 from ive.perception.polygons import centroid, outline
 from ive.tools.alignment import best_alignment, contact_length
 from ive.tools.outcomes import Failure, FailureKind
+from ive.tools.relation import placement_target
 from ive.tools.skills import ObjectParam, Skill, ToolSpec
 from ive.tools.tool import Effect, Tool, Touching
 
@@ -66,13 +67,10 @@ class AlignTool(Tool):
         if target_name in (None, skill.obj):
             message = f"expected align(obj_a, obj_b) with obj_b other than obj_a, got {skill}"
             return Failure(FailureKind.BAD_SKILL, message)
-        target = perception.objects.get(target_name or "")
-        if target is None or not target.visible:
-            return Failure(FailureKind.TARGET_NOT_VISIBLE, f"target {target_name!r} is not seen from above")
+        target = placement_target(perception, moved, target_name or "")
+        if isinstance(target, Failure):
+            return target
         visible = [g for g in perception.objects.values() if g.visible]
-        if support_of(target, visible, perception) == moved.name:
-            message = f"{target.name!r} rests on {moved.name!r}: it would ride along"
-            return Failure(FailureKind.TARGET_ON_OBJECT, message)
         source, goal = self._outline(perception, moved), self._outline(perception, target)
         if source is None or goal is None:
             return Failure(FailureKind.OBJECT_NOT_VISIBLE, f"no outline of {moved.name!r} or {target.name!r}")

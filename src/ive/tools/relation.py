@@ -110,6 +110,18 @@ class RelationTool(Tool):
         return self.spec.skill(obj, RELATIONS[int(rng.integers(len(RELATIONS)))], target)
 
 
+def placement_target(perception: Perception, moved: ObjectGeometry, name: str) -> ObjectGeometry | Failure:
+    """The object a skill places `moved` against, as the top view shows it, or why it cannot serve: it is not
+    seen from above, or it rests on `moved` (it would ride along)."""
+    target = perception.objects.get(name)
+    if target is None or not target.visible:
+        return Failure(FailureKind.TARGET_NOT_VISIBLE, f"target {name!r} is not seen from above")
+    visible = [g for g in perception.objects.values() if g.visible]
+    if support_of(target, visible, perception) == moved.name:
+        return Failure(FailureKind.TARGET_ON_OBJECT, f"{target.name!r} rests on {moved.name!r}: it would ride along")
+    return target
+
+
 def place_relation(perception: Perception, moved: ObjectGeometry, skill: Skill) -> DropPoint | Failure:
     """Relation-Based Placement: Stacked On the target, or beside it in one direction."""
     relation, target_name = (skill.args + (None, None))[:2]
@@ -117,12 +129,10 @@ def place_relation(perception: Perception, moved: ObjectGeometry, skill: Skill) 
         return Failure(
             FailureKind.BAD_SKILL, f"expected move(obj_a, RELATION, obj_b) with obj_b other than obj_a, got {skill}"
         )
-    target = perception.objects.get(target_name or "")
-    if target is None or not target.visible:
-        return Failure(FailureKind.TARGET_NOT_VISIBLE, f"target {target_name!r} is not seen from above")
+    target = placement_target(perception, moved, target_name or "")
+    if isinstance(target, Failure):
+        return target
     visible = [g for g in perception.objects.values() if g.visible]
-    if support_of(target, visible, perception) == moved.name:
-        return Failure(FailureKind.TARGET_ON_OBJECT, f"{target.name!r} rests on {moved.name!r}: it would ride along")
     if relation == STACKED_ON:
         covering = sorted(
             g.name for g in visible if g.name != moved.name and support_of(g, visible, perception) == target.name
