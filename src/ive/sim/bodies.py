@@ -5,8 +5,7 @@ files (PyBullet's `createCollisionShapeArray` takes convex meshes only as files)
 per user under the temporary directory, named by a hash of their text, and are written atomically: every
 process (worker processes too, which exit without running `atexit`) shares them, and none leaves a copy.
 Visual shapes are in-memory meshes. Shape ids are cached per physics client; the visual meshes' vertex lists,
-once per process. This module
-knows nothing of scenes, cameras or agents.
+once per process. This module knows nothing of scenes, cameras or agents.
 """
 
 from __future__ import annotations

@@ -62,16 +62,18 @@ def register_preset(name: str, objects: Sequence[ObjectSpec], description: str) 
     return PRESETS.register(name, Preset(specs, description), stacklevel=2)
 
 
-PRESETS.register("vima5", Preset(
-    (ObjectSpec("block", "yellow"), ObjectSpec("heart", "white"), ObjectSpec("ring", "blue"),
-     ObjectSpec("round", "red"), ObjectSpec("star", "green")),
+register_preset(
+    "vima5",
+    [ObjectSpec("block", "yellow"), ObjectSpec("heart", "white"), ObjectSpec("ring", "blue"),
+     ObjectSpec("round", "red"), ObjectSpec("star", "green")],
     "the paper's five objects (VimaBench's shapes and sizes)",
-))  # fmt: skip
-PRESETS.register("vima4", Preset(
-    (ObjectSpec("block", "yellow"), ObjectSpec("bowl", "blue"), ObjectSpec("heart", "red"),
-     ObjectSpec("cross", "green")),
+)  # fmt: skip
+register_preset(
+    "vima4",
+    [ObjectSpec("block", "yellow"), ObjectSpec("bowl", "blue"), ObjectSpec("heart", "red"),
+     ObjectSpec("cross", "green")],
     "four objects of the same kind, with a bowl",
-))  # fmt: skip
+)  # fmt: skip
 
 
 @dataclass(frozen=True)

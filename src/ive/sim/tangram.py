@@ -24,7 +24,7 @@ from ive.world import ObjectPose
 
 from .oracle import Oracle, register_oracle
 from .scene import ObjectSpec, register_preset
-from .shapes import Piece, flat_prism, register_shape
+from .shapes import Piece, flat_prism, register_shape, shape_geometry
 
 SIDE = 0.2
 """The side (m) of the square the seven pieces tile."""
@@ -63,6 +63,9 @@ TANGRAM_SET = (
 )  # fmt: skip
 """The kinds of the seven pieces of one set."""
 
+TANGRAM_KINDS = tuple(dict.fromkeys(TANGRAM_SET))
+"""The five kinds of piece, each once."""
+
 TANGRAM_COLOURS = ("red", "blue", "green", "yellow", "orange", "purple", "cyan")
 """The colour of each piece of `TANGRAM_SET`, in order (so the two large and the two small triangles differ)."""
 
@@ -86,8 +89,7 @@ def _register() -> None:
 def piece_polygon(kind: str, position: tuple[float, float, float], orientation: tuple[float, ...]) -> np.ndarray:
     """A piece's outline on the table from its ground-truth pose (what an evaluation measures; no agent reads
     it): its polygon in the body frame (centred on its bounding box) turned by the pose's yaw and moved."""
-    polygon = tangram_polygons()[kind]
-    body = polygon - (polygon.max(axis=0) + polygon.min(axis=0)) / 2
+    body = shape_geometry(kind).pieces[0].bottom[:, :2]  # as the simulator built it (`register_shape` centres it)
     x, y, z, w = orientation
     yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     c, s = math.cos(yaw), math.sin(yaw)
@@ -147,15 +149,15 @@ FITS = ("Flush", "Offset")
 
 def piece_kind(name: str) -> str | None:
     """The tangram kind an object's name ends with (``"red large triangle"`` -> ``"large triangle"``), or None."""
-    return next((kind for kind in tangram_polygons() if name == kind or name.endswith(" " + kind)), None)
+    return next((kind for kind in TANGRAM_KINDS if name == kind or name.endswith(" " + kind)), None)
 
 
 def side_name(polygon: np.ndarray, edge: int) -> str:
     """``Long`` for a piece's longest sides (a triangle's hypotenuse, the parallelogram's long pair), else
     ``Short`` (every side of the square)."""
-    lengths = [float(np.linalg.norm(np.roll(polygon, -1, axis=0)[i] - polygon[i])) for i in range(len(polygon))]
-    longest = max(lengths)
-    return "Long" if lengths[edge] > longest - 1e-6 and min(lengths) < longest - 1e-3 else "Short"
+    lengths = np.linalg.norm(np.roll(polygon, -1, axis=0) - polygon, axis=1)
+    longest = lengths.max()
+    return "Long" if lengths[edge] > longest - 1e-6 and lengths.min() < longest - 1e-3 else "Short"
 
 
 @dataclass(frozen=True)
