@@ -222,6 +222,7 @@ def explore(
     from ive.methods import DiskFullError, RunError, check_config, config_for, method_name
     from ive.methods import explore as run_explore
     from ive.methods import resume as run_resume
+    from ive.methods.knobs import comma_list
     from ive.methods.loop import unenforced_limits
     from ive.methods.run import check_models, check_out, resumed_config
     from ive.models.base import ModelError
@@ -244,7 +245,7 @@ def explore(
                 "describer": describer,
                 "explorer": explorer,
                 "verifier": verifier,
-                "tools": tuple(t.strip() for t in tools.split(",") if t.strip()) if tools is not None else None,
+                "tools": comma_list(tools) if tools is not None else None,
                 "max_skills": max_skills,
                 "lookahead": lookahead,
                 "history": history,

@@ -190,13 +190,15 @@ def run(
     """The downstream protocol (the paper's Tables 1 and 2): run the explorers, fix the test sets, train a world
     model and the policies on every run at equal budgets over seeds, test them beside chance, oracle replay and
     the positive control, and write the tables (OUT/downstream.md) and figures. Resumable."""
+    from ive.methods.knobs import comma_list
+
     changes = {
-        "methods": _split(methods) if methods is not None else None, "seeds": seeds, "train_seeds": train_seeds,
-        "steps": steps, "budget": budget, "tasks": _split(tasks) if tasks else None, "workers": workers,
+        "methods": comma_list(methods) if methods is not None else None, "seeds": seeds, "train_seeds": train_seeds,
+        "steps": steps, "budget": budget, "tasks": comma_list(tasks) if tasks else None, "workers": workers,
         "test_seed": test_seed, "control": control,
     }  # fmt: skip
     with _errors():
-        config = _protocol_config(tiny, config_file, changes, _split(learners) if learners is not None else None)
+        config = _protocol_config(tiny, config_file, changes, comma_list(learners) if learners is not None else None)
     _run(config, out, runs, comparison, report_only)
 
 
@@ -251,10 +253,8 @@ def compare(
 
 def downstream_compare(comparison: Path, tasks: str = "wm,bc", tiny: bool = False, out: Path | None = None) -> None:
     """`ive downstream compare` (and ``ive compare --downstream``): the protocol on a comparison's runs."""
+    from ive.methods.knobs import comma_list
+
     with _errors():
-        config = _protocol_config(tiny, None, {"methods": (), "tasks": _split(tasks)})
+        config = _protocol_config(tiny, None, {"methods": (), "tasks": comma_list(tasks)})
     _run(config, out or Path(comparison) / "downstream", comparison=Path(comparison))
-
-
-def _split(text: str) -> tuple[str, ...]:
-    return tuple(t.strip() for t in text.split(",") if t.strip())

@@ -110,6 +110,11 @@ def check_knobs(
                 )
 
 
+def comma_list(text: str) -> tuple[str, ...]:
+    """The comma-separated names in `text` (``"relation, grid,"`` -> ``("relation", "grid")``), empty ones left out."""
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
 def read_knob(knob: Knob, text: str) -> Any:
     """The value `text` (as typed after the flag) gives `knob`'s field; ConfigError saying what was expected."""
     text = text.strip()
@@ -130,7 +135,7 @@ def read_knob(knob: Knob, text: str) -> Any:
         if knob.kind == "ints":
             return tuple(int(part) for part in text.split(",") if part.strip())
         if knob.kind == "strs":
-            return tuple(part.strip() for part in text.split(",") if part.strip())
+            return comma_list(text)
         return text
     except ValueError:
         expected = {

@@ -116,6 +116,7 @@ def play(
     """
     from ive.methods import config_for
     from ive.methods.human import HUMAN_MODES, new_participant
+    from ive.methods.knobs import comma_list
     from ive.runs.config import ConfigError
     from ive.runs.store import RunStoreError
     from ive.world import parse_image_size
@@ -145,7 +146,7 @@ def play(
             who = participant if participant is not None else new_participant()
             knobs: dict[str, object] = {"image_size": parse_image_size(image_size)} if image_size is not None else {}
             if tools is not None:
-                knobs["tools"] = tuple(t.strip() for t in tools.split(",") if t.strip())
+                knobs["tools"] = comma_list(tools)
             config = config_for(
                 f"human-{mode}",
                 preset=None if preset in (None, "none") else preset,
