@@ -55,6 +55,25 @@ def edges(polygon: np.ndarray) -> list[Edge]:
     return [Edge(corners[i], corners[(i + 1) % len(corners)]) for i in range(len(corners))]
 
 
+def wrap(angle: float) -> float:
+    """`angle` in (-pi, pi]."""
+    wrapped = math.remainder(angle, 2 * math.pi)
+    return math.pi if wrapped == -math.pi else wrapped
+
+
+def facing_overlap(ea: Edge, eb: Edge, tolerance: float) -> float:
+    """How far (m) edge `ea` runs along edge `eb` while both its ends lie within `tolerance` (m) of `eb`'s line:
+    the overlap of its projection onto `eb` (0 when either end is farther off)."""
+    direction = np.array(eb.direction)
+    normal = np.array(eb.outward)
+    origin = np.asarray(eb.start)
+    ends = np.asarray([ea.start, ea.end]) - origin
+    if np.abs(ends @ normal).max() > tolerance:
+        return 0.0
+    along = np.sort(ends @ direction)
+    return float(max(0.0, min(along[1], eb.length) - max(along[0], 0.0)))
+
+
 def signed_area(polygon: np.ndarray) -> float:
     """The shoelace area (m^2): positive for a counter-clockwise polygon."""
     x, y = np.asarray(polygon, dtype=float).T

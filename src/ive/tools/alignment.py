@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ive.perception.polygons import Edge, centroid, edges
+from ive.perception.polygons import centroid, edges, facing_overlap, wrap
 
 ANGLE_TOLERANCE = math.radians(4.0)
 """Two edges this close to anti-parallel (rad) can touch along their length."""
@@ -67,12 +67,6 @@ def rotate(polygon: np.ndarray, angle: float, about: tuple[float, float]) -> np.
     return np.stack([c * p[:, 0] - s * p[:, 1], s * p[:, 0] + c * p[:, 1]], axis=1) + about
 
 
-def wrap(angle: float) -> float:
-    """`angle` in (-pi, pi]."""
-    wrapped = math.remainder(angle, 2 * math.pi)
-    return math.pi if wrapped == -math.pi else wrapped
-
-
 def contact_length(a: np.ndarray, b: np.ndarray, tolerance: float = CONTACT_TOLERANCE) -> float:
     """The length (m) along which the outlines of two counter-clockwise polygons touch: over every pair of
     edges that face each other (anti-parallel within `ANGLE_TOLERANCE`, closer than `tolerance`), the
@@ -82,19 +76,8 @@ def contact_length(a: np.ndarray, b: np.ndarray, tolerance: float = CONTACT_TOLE
         for eb in edges(b):
             if abs(wrap(ea.angle - eb.angle - math.pi)) > ANGLE_TOLERANCE:
                 continue
-            total += _facing_overlap(ea, eb, tolerance)
+            total += facing_overlap(ea, eb, tolerance)
     return total
-
-
-def _facing_overlap(ea: Edge, eb: Edge, tolerance: float) -> float:
-    direction = np.array(eb.direction)
-    normal = np.array(eb.outward)
-    origin = np.asarray(eb.start)
-    ends = np.asarray([ea.start, ea.end]) - origin
-    if np.abs(ends @ normal).max() > tolerance:
-        return 0.0
-    along = np.sort(ends @ direction)
-    return float(max(0.0, min(along[1], eb.length) - max(along[0], 0.0)))
 
 
 def overlap_area(polygon: np.ndarray, others: Sequence[np.ndarray], cell: float = CELL) -> float:
