@@ -1,5 +1,6 @@
 """Perception: RGB-D observation (depth, segmentation masks, camera model) -> object geometry,
-free space, drop points and the agent's own Stacked On / Near relations.
+free space, drop points, outlines and the agent's own relations (Stacked On / Near, and its registered
+vocabularies: `VOCABULARIES`).
 
 The same code would drive a real robot: it reads only `ive.world.Observation`, never simulator state.
 """
@@ -25,22 +26,30 @@ from ive.perception.drop_points import (
 )
 from ive.perception.geometry import GROUND_TOLERANCE, TOP_SURFACE_BAND, ObjectGeometry, Perception, perceive
 from ive.perception.relations import (
+    CONTACT_RELATIONS,
+    CONTACT_RESOLUTIONS,
     DETAILED_RELATIONS,
     DISTANCE_CLASSES,
+    EDGE_CONTACT,
     NEAR_FRACTION,
     RESOLUTIONS,
     STACK_MIN_LIFT,
     STACK_MIN_OVERLAP,
+    VOCABULARIES,
+    AgentVocabulary,
     bbox_gap,
     describe_relations,
     detailed_relations_from,
     direction_of,
     distance_class,
     gap_class,
+    is_agent_graph,
     is_stacked_on,
     project,
     projected_edges,
+    register_vocabulary,
     relations_from,
+    resolutions_of,
     rests_over,
     support_of,
     within,
@@ -48,6 +57,14 @@ from ive.perception.relations import (
 
 __all__ = [
     "CELL_MARGIN",
+    "CONTACT_RELATIONS",
+    "CONTACT_RESOLUTIONS",
+    "EDGE_CONTACT",
+    "VOCABULARIES",
+    "AgentVocabulary",
+    "is_agent_graph",
+    "register_vocabulary",
+    "resolutions_of",
     "DROP_OFFSET",
     "EDGE_MARGIN",
     "GROUND_TOLERANCE",

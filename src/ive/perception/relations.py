@@ -24,18 +24,31 @@ as the images show it) and a distance class, the gap relative to the smaller obj
 (`DISTANCE_CLASSES`: touching, close, apart; nothing beyond), e.g. ``<blue ring, To The Left Of
 (close), red round>``. `project` reads a detailed graph at a coarser resolution (`RESOLUTIONS`):
 stacks alone, Near at each class, directions without classes.
+
+`contact_relations_from` is the tangram's vocabulary (`CONTACT_RELATIONS`), the relations of that task:
+Stacked On as `relations_from` sees it, and for each pair it sees Near whose outlines meet edge to edge
+(`ive.perception.contacts`), an edge contact of its kind, e.g. ``<blue square, Edge Contact (short-long
+flush), red large triangle>``; pieces that merely lie close have no relation. It projects
+(`CONTACT_RESOLUTIONS`) to stacks and to the pairs in contact without their kinds.
+
+The agent's vocabularies are registered by name (`VOCABULARIES`, `register_vocabulary`, ``ive list
+vocabularies``): ``objects`` (the detailed one, the default) and ``tangram``.
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
+from ive.perception.contacts import CONTACT_KINDS, edge_contact
 from ive.perception.geometry import ObjectGeometry, Perception, perceive
 from ive.perception.masks import dilate
+from ive.perception.polygons import outline
+from ive.registry import Registry
 from ive.scene.graph import NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.world import DEFAULT_WORKSPACE, DIRECTIONS, Observation, Workspace
 
@@ -67,6 +80,25 @@ distance class."""
 RESOLUTIONS = ("stacks", "touching", "close", "apart", "direction", "detail")
 """How finely `project` reads a detailed graph: Stacked On only; Near up to each distance class; the
 direction of touching or close pairs without their class; everything."""
+
+EDGE_CONTACT = "Edge Contact"
+"""Two pieces in edge contact, of a kind not given (a contact graph read without kinds, or imagined)."""
+
+CONTACT_RELATIONS = RelationVocabulary(
+    names=(STACKED_ON, NEAR, EDGE_CONTACT, *(f"{EDGE_CONTACT} ({kind})" for kind in CONTACT_KINDS)),
+    symmetric=frozenset({NEAR, EDGE_CONTACT}),
+)
+"""The tangram's vocabulary: Stacked On, and edge contact with its kind (or, read coarser or imagined,
+without); Near too, which its describer does not write but the paper's graphs (a model's) hold."""
+
+CONTACT_RESOLUTIONS = ("stacks", "contact", "detail")
+"""How finely `project` reads a contact graph: Stacked On only; the pairs in edge contact, without kinds;
+everything."""
+
+
+def resolutions_of(graph: SceneGraph) -> tuple[str, ...]:
+    """The resolutions `project` reads `graph` at: `CONTACT_RESOLUTIONS` for a contact graph, else `RESOLUTIONS`."""
+    return CONTACT_RESOLUTIONS if graph.relations is CONTACT_RELATIONS else RESOLUTIONS
 
 
 def describe_relations(
@@ -108,6 +140,112 @@ def detailed_relations_from(perception: Perception, names: Iterable[str]) -> Sce
     return SceneGraph(names, edges, DETAILED_RELATIONS)
 
 
+def contact_relations_from(perception: Perception, names: Iterable[str]) -> SceneGraph:
+    """The view in the tangram's vocabulary (`CONTACT_RELATIONS`; see the module docstring). A piece seen
+    lifted (`perched_on`) is Stacked On the piece it rests on, however little of it lies over that one."""
+    plain = relations_from(perception, names)
+    stacked = {e.subject: e.object for e in plain.edges if e.relation == STACKED_ON}
+    for name in plain.nodes:
+        support = None if name in stacked else perched_on(name, perception, plain.nodes)
+        if support is not None and stacked.get(support) != name:
+            stacked[name] = support
+    edges = [Relation(top, STACKED_ON, below) for top, below in stacked.items()]
+    pairs = {frozenset(pair) for pair in stacked.items()}
+    outlines: dict[str, np.ndarray | None] = {}
+    for edge in plain.edges:
+        if edge.relation != NEAR or frozenset((edge.subject, edge.object)) in pairs:
+            continue
+        kind = _contact_kind(edge.subject, edge.object, perception, outlines)
+        if kind is not None:
+            edges.append(Relation(edge.subject, f"{EDGE_CONTACT} ({kind})", edge.object))
+    return SceneGraph(plain.nodes, edges, CONTACT_RELATIONS)
+
+
+LIFTED = 1.6
+"""A flat piece whose top is this many times the set's thickness above the table lies on something."""
+
+
+def perched_on(name: str, perception: Perception, names: Iterable[str]) -> str | None:
+    """The piece a flat piece rests on where it lies only a little over it (so `support_of`'s footprint overlap
+    does not see it): its top is `LIFTED` times the pieces' thickness (the lowest top of the set, which lies on
+    the table) above the table, and a neighbour's surface around it is at least `STACK_MIN_LIFT` below it; the
+    highest such neighbour. None for a piece that lies flat on the table."""
+    seen = [perception.objects[n] for n in names if n in perception.objects and perception.objects[n].visible]
+    piece = perception.objects.get(name)
+    if piece is None or not piece.visible or len(seen) < 2:
+        return None
+    table = perception.workspace.table_z
+    thickness = min(g.top_height for g in seen) - table
+    top = piece.top_height
+    if thickness <= 0 or top - table < LIFTED * thickness:
+        return None
+    border = dilate(piece.mask, BORDER_PIXELS) & ~piece.mask
+    best: tuple[float, str] | None = None
+    for other in seen:
+        surface = perception.heights[border & other.mask] if other.name != name else np.empty(0)
+        if len(surface) < MIN_BORDER_PIXELS:
+            continue
+        height = float(np.median(surface))
+        if top >= height + STACK_MIN_LIFT and (best is None or height > best[0]):
+            best = (height, other.name)
+    return None if best is None else best[1]
+
+
+def _contact_kind(a: str, b: str, perception: Perception, outlines: dict[str, np.ndarray | None]) -> str | None:
+    """The kind of the edge contact between two objects' outlines (each measured once), or None."""
+    for name in (a, b):
+        if name not in outlines:
+            geometry = perception.objects[name]
+            outlines[name] = outline(geometry.mask, perception.points, perception.pixel_pitch)
+    first, second = outlines[a], outlines[b]
+    contact = edge_contact(first, second) if first is not None and second is not None else None
+    return contact.kind if contact is not None else None
+
+
+@dataclass(frozen=True)
+class AgentVocabulary:
+    """One of the agent's own relation vocabularies: its relations, how perception describes a view in it
+    (``describe(perception, names)``), and one line on what it says."""
+
+    relations: RelationVocabulary
+    describe: Callable[[Perception, Sequence[str]], SceneGraph]
+    description: str
+
+
+VOCABULARIES: Registry[AgentVocabulary] = Registry("vocabulary", lambda vocabulary: vocabulary.description)
+"""The agent's vocabularies by name (`ive list vocabularies`; a run's ``vocabulary``): more join with
+`register_vocabulary`."""
+
+
+def register_vocabulary(
+    name: str,
+    relations: RelationVocabulary,
+    describe: Callable[[Perception, Sequence[str]], SceneGraph],
+    description: str,
+) -> AgentVocabulary:
+    """Make a vocabulary of the agent's known by name: `describe` returns graphs over `relations`."""
+    return VOCABULARIES.register(name, AgentVocabulary(relations, describe, description), stacklevel=2)
+
+
+def is_agent_graph(graph: SceneGraph) -> bool:
+    """Whether `graph` is in one of the agent's registered vocabularies (not the paper's Stacked On / Near)."""
+    return any(graph.relations is vocabulary.relations for vocabulary in VOCABULARIES.values())
+
+
+register_vocabulary(
+    "objects",
+    DETAILED_RELATIONS,
+    detailed_relations_from,
+    "Stacked On; each pair's direction and distance class, relative to the objects' size",
+)
+register_vocabulary(
+    "tangram",
+    CONTACT_RELATIONS,
+    contact_relations_from,
+    "Stacked On; pieces touching edge to edge, with their sides (long, short), flush or offset",
+)
+
+
 def gap_class(a: ObjectGeometry, b: ObjectGeometry) -> str | None:
     """The distance class of two footprints' gap (`DISTANCE_CLASSES`), or None beyond the last."""
     return distance_class(bbox_gap(a, b), min(a.radius, b.radius))
@@ -139,7 +277,8 @@ def project(graph: SceneGraph, resolution: str) -> SceneGraph:
     """
     if resolution == "detail":
         return graph
-    return SceneGraph(graph.nodes, projected_edges(graph, resolution), DETAILED_RELATIONS)
+    relations = CONTACT_RELATIONS if graph.relations is CONTACT_RELATIONS else DETAILED_RELATIONS
+    return SceneGraph(graph.nodes, projected_edges(graph, resolution), relations)
 
 
 def projected_edges(graph: SceneGraph, resolution: str) -> tuple[Relation, ...]:
@@ -151,13 +290,20 @@ def projected_edges(graph: SceneGraph, resolution: str) -> tuple[Relation, ...]:
 
 
 def projections(graph: SceneGraph) -> dict[str, tuple[Relation, ...]]:
-    """`projected_edges(graph, r)` for every resolution r of `RESOLUTIONS`, read in one pass over the edges."""
-    kept: dict[str, list[Relation]] = {resolution: [] for resolution in RESOLUTIONS[:-1]}
+    """`projected_edges(graph, r)` for every resolution r of `resolutions_of(graph)`, read in one pass over the
+    edges."""
+    kept: dict[str, list[Relation]] = {resolution: [] for resolution in resolutions_of(graph)[:-1]}
     for edge in graph.edges:
         for resolution, relation in _read_as(edge.relation):
-            kept[resolution].append(
-                edge if relation == edge.relation else Relation(edge.subject, relation, edge.object)
-            )
+            if resolution not in kept:
+                continue
+            if relation == edge.relation:
+                kept[resolution].append(edge)
+            elif relation == EDGE_CONTACT:  # symmetric: its objects in sorted order, as a graph stores them
+                first, second = sorted((edge.subject, edge.object))
+                kept[resolution].append(Relation(first, relation, second))
+            else:
+                kept[resolution].append(Relation(edge.subject, relation, edge.object))
     found = {resolution: tuple(sorted(edges)) for resolution, edges in kept.items()}
     found["detail"] = graph.edges
     return found
@@ -170,8 +316,10 @@ _CLASS_RANK = {name: rank for rank, (name, _) in enumerate(DISTANCE_CLASSES)}
 def _read_as(relation: str) -> tuple[tuple[str, str], ...]:
     """(resolution, the relation it reads as there) for each coarser resolution that keeps `relation`."""
     if relation == STACKED_ON:
-        return tuple((resolution, STACKED_ON) for resolution in RESOLUTIONS[:-1])
+        return tuple((resolution, STACKED_ON) for resolution in (*RESOLUTIONS[:-1], "contact"))
     direction, distance = _split(relation)
+    if EDGE_CONTACT in (relation, direction):  # of a kind, or (imagined) of one not known
+        return (("contact", EDGE_CONTACT),)
     rank = _CLASS_RANK.get(distance)
     if rank is None:
         return ()

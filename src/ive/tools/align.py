@@ -5,10 +5,11 @@ Place: the outlines of both pieces and of every other visible object from the to
 (`ive.perception.polygons.outline`), then `ive.tools.alignment.best_alignment` over every pair of their edges;
 the plan carries its own turn (`DropPoint.rotation`) and is executed as one pick-place. It refuses a target it
 does not see, one resting on the moved piece, and a scene where no placement touches the target without
-covering a piece (*nothing free*). Check: the moved piece lies on the table (on nothing) and its outline
-touches the target's along at least `CHECK_SHARE` of the contact the plan expected.
+covering a piece (*nothing free*). Check: the moved piece lies on the table (on nothing, nor perched on an
+edge: `ive.perception.relations.perched_on`) and its outline touches the target's along at least `CHECK_SHARE`
+of the contact the plan expected.
 
-Not in the default tool box: the tangram preset's tool (`--tools align`, with the others as wanted).
+Not in the default tool box: the tangram preset brings it (`--preset tangram`: tools align, grid, arrange).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numpy as np
 from ive.perception import DropPoint, ObjectGeometry, Perception, support_of
 from ive.perception.drop_points import DROP_OFFSET
 from ive.perception.polygons import centroid, outline
+from ive.perception.relations import perched_on
 from ive.tools.alignment import best_alignment, contact_length
 from ive.tools.outcomes import Failure, FailureKind
 from ive.tools.relation import placement_target
@@ -94,7 +96,7 @@ class AlignTool(Tool):
         if target is None or not target.visible:
             return f"target {target_name!r} is no longer seen from above"
         visible = [g for g in after.objects.values() if g.visible]
-        support = support_of(moved, visible, after)
+        support = support_of(moved, visible, after) or perched_on(skill.obj, after, after.objects)
         if support is not None:
             return f"{skill.obj!r} landed on {support!r}"
         source, goal = self._outline(after, moved), self._outline(after, target)
