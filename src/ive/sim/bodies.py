@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ._bullet import pybullet as p
-from .shapes import colour_rgb, piece_obj_text, shape_geometry, visual_mesh
+from .shapes import colour_rgb, is_flat, piece_obj_text, shape_geometry, visual_mesh
 
 OBJECT_MASS = 0.1
 """Mass of every object (kg); VimaBench also gives its objects fixed small masses."""
@@ -109,6 +109,10 @@ class ShapeCache:
         return self.visual[key]
 
 
+FLAT_INERTIA = 1e6
+"""How many times its own a flat shape's moment of inertia about the horizontal axes is made."""
+
+
 def create_object(
     cache: ShapeCache, shape: str, colour: str, position: tuple[float, float, float], orientation: tuple[float, ...]
 ) -> int:
@@ -129,6 +133,10 @@ def create_object(
         activationState=p.ACTIVATION_STATE_ENABLE_SLEEPING,
         physicsClientId=cache.client,
     )
+    if is_flat(shape):  # turns about z only: no torque about x or y moves it measurably
+        ixx, iyy, izz = p.getDynamicsInfo(body, -1, physicsClientId=cache.client)[2]
+        inertia = (ixx * FLAT_INERTIA, iyy * FLAT_INERTIA, izz)
+        p.changeDynamics(body, -1, localInertiaDiagonal=inertia, physicsClientId=cache.client)
     return body
 
 

@@ -250,10 +250,12 @@ SHAPES: tuple[str, ...] = tuple(_BUILDERS)
 
 @dataclass(frozen=True)
 class ShapeSource:
-    """How a shape is built: `build()` gives its convex pieces in metres, in its body frame."""
+    """How a shape is built: `build()` gives its convex pieces in metres, in its body frame; a `flat` one (a
+    tangram piece) turns about the vertical axis only."""
 
     build: Callable[[], Sequence[Piece]]
     description: str
+    flat: bool = False
 
 
 SHAPE_SOURCES: Registry[ShapeSource] = Registry("shape", lambda source: source.description)
@@ -273,9 +275,11 @@ def flat_prism(polygon: np.ndarray, height: float) -> Piece:
     return _prism(np.asarray(polygon, dtype=np.float64), -height / 2, height / 2)
 
 
-def register_shape(name: str, build: Callable[[], Sequence[Piece]], description: str) -> None:
+def register_shape(name: str, build: Callable[[], Sequence[Piece]], description: str, *, flat: bool = False) -> None:
     """Make a shape of one's own buildable by name (an `ObjectSpec`'s shape, a preset's), at the size `build`
-    gives, moved so its bounding box is centred on the body origin. Random scenes do not draw it."""
+    gives, moved so its bounding box is centred on the body origin. Random scenes do not draw it. A `flat`
+    shape turns about the vertical axis only (`ShapeSource`): a thin piece that a knock would tip onto its
+    edge stays lying flat, as a tangram's pieces are meant to."""
 
     def centred() -> list[Piece]:
         pieces = list(build())
@@ -283,7 +287,13 @@ def register_shape(name: str, build: Callable[[], Sequence[Piece]], description:
         offset = (vertices.max(axis=0) + vertices.min(axis=0)) / 2
         return [Piece(p.bottom - offset, p.top - offset) for p in pieces]
 
-    SHAPE_SOURCES.register(name, ShapeSource(centred, description), stacklevel=2)
+    SHAPE_SOURCES.register(name, ShapeSource(centred, description, flat), stacklevel=2)
+
+
+def is_flat(shape: str) -> bool:
+    """Whether `shape` turns about the vertical axis only (`register_shape`'s ``flat``)."""
+    source = SHAPE_SOURCES.get(shape)
+    return source is not None and source.flat
 
 
 COLOURS: dict[str, tuple[float, float, float]] = {

@@ -76,9 +76,15 @@ def _prism_of(polygon: np.ndarray) -> Callable[[], list[Piece]]:
 
 def _register() -> None:
     for kind, polygon in tangram_polygons().items():
-        register_shape(kind, _prism_of(polygon), f"tangram piece, {HEIGHT * 100:g} cm thick")
+        register_shape(kind, _prism_of(polygon), f"tangram piece, {HEIGHT * 100:g} cm thick", flat=True)
     objects = [ObjectSpec(kind, colour) for kind, colour in zip(TANGRAM_SET, TANGRAM_COLOURS, strict=True)]
-    register_preset("tangram", objects, f"the seven tangram pieces of a {SIDE * 100:g} cm square")
+    register_preset(
+        "tangram",
+        objects,
+        f"the seven tangram pieces of a {SIDE * 100:g} cm square (tools align, grid, arrange)",
+        tools=("align", "grid", "arrange"),  # flat pieces: no stacking, which tips a thin piece onto its edge
+        vocabulary="tangram",
+    )
     register_oracle(TangramOracle("tangram"))
     register_oracle(TangramOracle("tangram-contact", sides=False))
 
