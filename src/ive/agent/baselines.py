@@ -6,9 +6,9 @@ simulators or models, and neither names a tool: both ask the run's `ToolBox`.
 - `RandomExplorer` (``--agent random``): one uniformly random skill per cycle, no planning: a
   uniform tool, a uniform object, uniform arguments (`ToolBox.sample`).
 - `RuleExplorer` (``--explorer rule``): rules generate the target graph (one random change to the
-  current graph: put a random object On, Near or away from another), and the skill writer turns the
-  change into a skill of the tool box whose effect makes it (`ToolBox.achieving`), as the paper's
-  rule-based variant keeps the model for writing skills.
+  current graph: put a random object On, Near or away from another, or, with a tool box that aligns
+  pieces, against it), and the skill writer turns the change into a skill of the tool box whose effect
+  makes it (`ToolBox.achieving`), as the paper's rule-based variant keeps the model for writing skills.
 """
 
 from __future__ import annotations
@@ -20,10 +20,11 @@ import numpy as np
 from ive.agent.types import ExplorerContext, Proposal
 from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.stacks import is_topmost, top_of_stack
-from ive.tools import DEFAULT_TOOLS, Beside, Cleared, OnTop, Skill, ToolBox
+from ive.tools import DEFAULT_TOOLS, Beside, Cleared, OnTop, Skill, ToolBox, Touching
 
-CHANGES = {"stack": OnTop, "near": Beside, "away": Cleared}
-"""The rule explorer's changes to a graph, and the effect a skill must have to make each."""
+CHANGES = {"stack": OnTop, "near": Beside, "away": Cleared, "touch": Touching}
+"""The rule explorer's changes to a graph, and the effect a skill must have to make each (``touch`` only
+where the tool box has such a skill: the tangram's align)."""
 
 
 class RandomExplorer:
@@ -55,6 +56,8 @@ class RuleExplorer:
         self.objects = tuple(objects)
         self.tools = tools
         self.rng = np.random.default_rng(seed)
+        aligns = len(self.objects) > 1 and tools.achieving(Touching, self.objects[0], self.objects)
+        self.changes = tuple(c for c in CHANGES if c != "touch" or aligns)
 
     def reseed(self, seed: Sequence[int] | int) -> None:
         self.rng = np.random.default_rng(seed)
@@ -67,12 +70,12 @@ class RuleExplorer:
         moved = movable[int(self.rng.integers(len(movable)))]
         others = [n for n in current.nodes if n != moved]
         other = others[int(self.rng.integers(len(others)))]
-        change = tuple(CHANGES)[int(self.rng.integers(len(CHANGES)))]
+        change = self.changes[int(self.rng.integers(len(self.changes)))]
         if change == "stack" and top_of_stack(current, other) == moved:
             change = "near"  # `moved` already tops the stack through `other`: stacking changes nothing
         skill = self.write_skill(current, moved, other, change)
         if skill is None:  # the tool box has no skill for this change: try the others in turn
-            for change in CHANGES:
+            for change in self.changes:
                 if (skill := self.write_skill(current, moved, other, change)) is not None:
                     break
         if skill is None:
@@ -85,7 +88,7 @@ class RuleExplorer:
         kept = [e for e in current.edges if moved not in (e.subject, e.object)]
         if change == "stack":
             kept.append(Relation(moved, STACKED_ON, top_of_stack(current, other)))
-        elif change == "near":
+        elif change in ("near", "touch"):
             kept.append(Relation(moved, NEAR, other))
         return current.with_edges(kept)
 

@@ -31,8 +31,8 @@ from ive.agent.types import ExplorerContext, Proposal, Verdict, VerifierContext
 from ive.perception import RELATION_OFFSET, Perception, perceive
 from ive.perception.relations import (
     DETAILED_RELATIONS,
-    RESOLUTIONS,
-    detailed_relations_from,
+    EDGE_CONTACT,
+    VOCABULARIES,
     direction_of,
     distance_class,
     projections,
@@ -65,18 +65,26 @@ DISTANCE_BONUS = 0.01
 
 
 class PerceptionDescriber:
-    """Scene Describer from perception: Stacked On / Near measured in the top RGB-D view, or, `detailed`,
-    the agent's finer vocabulary (directions and distance classes; `ive.perception.relations`)."""
+    """Scene Describer from perception: Stacked On / Near measured in the top RGB-D view, or, `detailed`, in
+    one of the agent's finer vocabularies by name (`ive.perception.VOCABULARIES`: ``objects``, directions and
+    distance classes; ``tangram``, edge contacts besides)."""
 
-    def __init__(self, objects: Sequence[str], workspace: Workspace = DEFAULT_WORKSPACE, detailed: bool = False):
+    def __init__(
+        self,
+        objects: Sequence[str],
+        workspace: Workspace = DEFAULT_WORKSPACE,
+        detailed: bool = False,
+        vocabulary: str = "objects",
+    ):
         self.objects = tuple(objects)
         self.workspace = workspace
         self.detailed = detailed
+        self.vocabulary = VOCABULARIES[vocabulary]
 
     def describe(self, observation: Observation) -> SceneGraph:
         perception = perceive(observation, self.workspace)
         if self.detailed:
-            return detailed_relations_from(perception, self.objects)
+            return self.vocabulary.describe(perception, self.objects)
         return relations_from(perception, self.objects)
 
 
@@ -114,7 +122,8 @@ class SkillEffectModel:
     `OnTop` puts it on the top of the target's stack; `Beside` puts it `RELATION_OFFSET` beside the
     target; `AtPoint` (a grid cell) puts it there and `Offset` that far from where it was, on the table;
     `Cleared` (arrange) puts it alone; `InPlace` (a turn) changes nothing it can predict; `Touching` (an
-    edge alignment) leaves it Near the target, where exactly not known ahead. From the
+    edge alignment) leaves it Near the target (in the tangram's vocabulary, in an `EDGE_CONTACT` of a kind
+    not known ahead), where exactly not known ahead. From the
     imagined footprints it then takes its direction and distance class to every object (a detailed
     graph, `ive.perception.DETAILED_RELATIONS`) or is Near what it ends touching (a plain one).
     Corrections: a skill seen before from the same scene, the moved object lifted out (where it stood
@@ -231,8 +240,11 @@ class SkillEffectModel:
         edges = [Relation(moved, STACKED_ON, support)] if support is not None else []
         if state.graph.relations is DETAILED_RELATIONS:
             return edges + self._detailed_by_geometry(state, moved, centres, support)
-        if isinstance(effect, Touching):  # against the target; where exactly is not known ahead
-            return [Relation(moved, NEAR, effect.target)]
+        contacts = EDGE_CONTACT in state.graph.relations.names  # the tangram's: contacts only, made by aligning
+        if isinstance(effect, Touching):  # against the target; where exactly (and which edges) not known ahead
+            return [Relation(moved, EDGE_CONTACT if contacts else NEAR, effect.target)]
+        if contacts:
+            return edges
         if isinstance(effect, Beside):
             votes = self.near_counts.get((moved, effect.direction, effect.target))
             if votes and votes[1]:
@@ -375,7 +387,7 @@ class SymbolicExplorer:
         self.workspace = workspace
         self.discount = discount
         self.rng = np.random.default_rng(seed)
-        self._projected: dict[str, set[tuple]] = {r: set() for r in RESOLUTIONS}
+        self._projected: dict[str, set[tuple]] = defaultdict(set)  # by resolution
         self._projected_rows = 0  # memory graphs already read into `_projected` (memory only grows)
         self._ranked: tuple[Observation, list[_Plan]] | None = None  # this step's plans, for re-proposals
 
@@ -496,7 +508,7 @@ class _Seen:
         count = 0
         earlier = [_views(s) for s in plan_states]
         for resolution, view in _views(graph).items():
-            if view not in self.projected[resolution] and all(e[resolution] != view for e in earlier):
+            if view not in self.projected.get(resolution, ()) and all(e[resolution] != view for e in earlier):
                 count += 1
         return count
 
