@@ -976,12 +976,13 @@ _register_downstream_commands()
 def list_command(
     what: Annotated[
         str | None,
-        typer.Argument(help="methods, tools, worlds, oracles, models, presets or shapes (default: every one)."),
+        typer.Argument(help="methods, tools, vocabularies, worlds, oracles, models, presets or shapes (default: all)."),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per entry instead of tables.")] = False,
 ) -> None:
-    """List what ive knows by name: the methods, tools, worlds, oracles, model backends, tabletop presets and
-    shapes a command or config can name, where each came from (built in, or the plugin that registered it)
+    """List what ive knows by name: the methods, tools, the agent's relation vocabularies, worlds, oracles, model
+    backends, tabletop presets and shapes a command or config can name, where each came from (built in, or the
+    plugin that registered it)
     and what it is, in one line.
 
     Plugins (IVE_PLUGINS, `ive.plugins` entry points) are loaded first, so what they add is listed too."""

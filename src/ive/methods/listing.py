@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ive.models.specs import BACKENDS
+from ive.perception.relations import VOCABULARIES
 from ive.registry import Registry
 from ive.sim.oracle import ORACLES
 from ive.sim.scene import PRESETS
@@ -14,10 +15,10 @@ from .worlds import WORLDS
 
 
 def registries() -> dict[str, Registry]:
-    """The registries by what `ive list` calls them: methods, tools, worlds, oracles, models (the kinds of
-    model backend), and the tabletop's presets and shapes, each with what the built-ins and the plugins loaded
-    so far registered."""
+    """The registries by what `ive list` calls them: methods, tools, the agent's relation vocabularies, worlds,
+    oracles, models (the kinds of model backend), and the tabletop's presets and shapes, each with what the
+    built-ins and the plugins loaded so far registered."""
     return {
-        "methods": METHODS, "tools": TOOLS, "worlds": WORLDS, "oracles": ORACLES, "models": BACKENDS,
-        "presets": PRESETS, "shapes": SHAPE_SOURCES,
+        "methods": METHODS, "tools": TOOLS, "vocabularies": VOCABULARIES, "worlds": WORLDS, "oracles": ORACLES,
+        "models": BACKENDS, "presets": PRESETS, "shapes": SHAPE_SOURCES,
     }  # fmt: skip

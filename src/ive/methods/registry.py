@@ -300,7 +300,22 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     if options:
         agent = agent.replace(**options)
         check_reads_back(method, agent, options)
-    return ExploreConfig(agent=agent, world=world, **run)
+    return ExploreConfig(agent=with_preset_defaults(agent, world, options), world=world, **run)
+
+
+def with_preset_defaults(agent: AgentConfig, world: WorldConfig, given: Mapping[str, Any] = {}) -> AgentConfig:
+    """`agent` with what the tabletop preset brings (`ive.sim.Preset`: its tools, its relation vocabulary) in
+    the fields of its own it has and `given` does not set; ``--preset tangram`` brings the align tool so."""
+    if world.kind != "tabletop" or world.preset is None:
+        return agent
+    from ive.sim.scene import PRESETS
+
+    preset = PRESETS.get(world.preset)
+    if preset is None:
+        return agent
+    brought = {"tools": preset.tools or None, "vocabulary": preset.vocabulary}
+    changes = {k: v for k, v in brought.items() if v is not None and k not in given and hasattr(agent, k)}
+    return agent.replace(**changes) if changes else agent
 
 
 def check_reads_back(method: str, agent: AgentConfig, options: Mapping[str, Any]) -> None:

@@ -10,6 +10,7 @@ from typing import Any, ClassVar
 from ive.agent.types import Explorer
 from ive.models.accounting import CallTotals
 from ive.models.base import ChatModel
+from ive.perception import VOCABULARIES
 from ive.runs.config import AgentConfig, ConfigError, check_count, check_number, register_agent_config
 from ive.tools import PAPER_TOOLS, ToolBox, known_tools
 from ive.world import check_image_size
@@ -68,6 +69,9 @@ class LoopAgent(AgentConfig):
             ``replace(model=SPEC)`` (`config_for`'s ``model=``, ``--model``) gives SPEC to every module left
             at its default; ``replace`` also takes the `ALIASES`.
         tools: the action tools the agent may use, by name (`ive.tools.known_tools`).
+        vocabulary: the agent's own relations (`ive.perception.VOCABULARIES`) that the perception describer
+            writes for an offline explorer: ``objects`` (directions, distance classes) or ``tangram`` (edge
+            contacts besides); a preset may name its own (`--preset tangram`: ``tangram``).
         max_skills: N, the most skills per proposal.
         lookahead: skills the offline symbolic explorer imagines ahead (at most N); 1 replans after
             every skill, which explored best (see `ive.agent.symbolic.SymbolicExplorer`).
@@ -105,6 +109,7 @@ class LoopAgent(AgentConfig):
     explorer: str = "symbolic"
     verifier: str = "symbolic"
     tools: tuple[str, ...] = PAPER_TOOLS
+    vocabulary: str = "objects"
     max_skills: int = 3
     lookahead: int = 1
     history: int = 5
@@ -156,6 +161,9 @@ class LoopAgent(AgentConfig):
         unknown = [t for t in self.tools if t not in known_tools()]
         if unknown and "tools" not in given:
             raise ConfigError(f"unknown tools {', '.join(unknown)}; known: {', '.join(known_tools())}")
+        if self.vocabulary not in VOCABULARIES:
+            known = ", ".join(VOCABULARIES)
+            raise ConfigError(f"unknown vocabulary {self.vocabulary!r}; known: {known} (`ive list vocabularies`)")
         if (self.scene_as_text or self.image_size) and not self.backends and "models" not in given:
             flag = "--scene-as-text" if self.scene_as_text else "--image-size"
             raise ConfigError(f"{flag} sets what a model is shown, and no module of this run calls a model")

@@ -14,7 +14,7 @@ import numpy as np
 from ive.agent.loop import CyclePlan, Interaction
 from ive.agent.types import ModuleFailed, RecordsCalls
 from ive.models.base import ChatModel
-from ive.perception import DETAILED_RELATIONS as AGENT_RELATIONS
+from ive.perception import VOCABULARIES
 from ive.runs.recorder import OnProgress, episode_seed, put_world_back
 from ive.runs.store import CallRecord, CycleRecord, StepRecord
 from ive.scene.graph import RelationVocabulary, SceneGraph, SceneGraphError, parse_recorded
@@ -90,7 +90,8 @@ class LoopSession:
         self.store = context.store
         self.world = context.world
         self.recorder = context.recorder
-        self.memory = Memory(relations=AGENT_RELATIONS)  # every vocabulary a describer of the loop writes
+        # every vocabulary a describer of the loop writes: the paper's lies within each of the agent's
+        self.memory = Memory(relations=VOCABULARIES[self.agent.vocabulary].relations)
         served = module_models(self.agent, context.models) if context.models is not None else {}
         opened = open_models(self.agent, context.out, skip=served)
         self._opened: dict[int, tuple[ChatModel, set[str]]] = {}

@@ -19,10 +19,9 @@ from ive.agent.symbolic import (
 )
 from ive.agent.types import Describer, ModelCall, Transition, Verdict, Verifier, VerifierContext
 from ive.models.base import ChatModel
-from ive.perception import DETAILED_RELATIONS as AGENT_RELATIONS
-from ive.perception.relations import projected_edges
+from ive.perception.relations import CONTACT_RELATIONS, is_agent_graph, projected_edges
 from ive.runs.config import ConfigError
-from ive.scene.graph import SceneGraph
+from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.tools import ActionTools, ToolBox, tool_box
 from ive.world import GroundTruth, ModelViewRobot, Workspace
@@ -123,7 +122,7 @@ def _vlm_modules(
 ):
     """The VLM describer, verifier and explorer over `models`: the perception describer (`detailed` or
     not) where no model describes, None for a module without a model."""
-    describer: Describer = PerceptionDescriber(objects, workspace, detailed=detailed)
+    describer: Describer = PerceptionDescriber(objects, workspace, detailed=detailed, vocabulary=agent.vocabulary)
     if not models:
         return describer, None, None
     from ive.agent import VLMDescriber, VLMExplorer, VLMVerifier
@@ -191,8 +190,13 @@ def paper_graph(graph: None) -> None: ...
 def paper_graph(graph: SceneGraph | None) -> SceneGraph | None:
     """`graph` in the paper's vocabulary: a detailed graph read at the ``touching`` resolution (Stacked On, and
     Near for touching pairs), any other graph as it is."""
-    if graph is None or graph.relations is not AGENT_RELATIONS:
+    if graph is None or not is_agent_graph(graph):
         return graph
+    if graph.relations is CONTACT_RELATIONS:  # the tangram's: pieces in edge contact touch
+        edges = projected_edges(graph, "contact")
+        return SceneGraph(
+            graph.nodes, [e if e.relation == STACKED_ON else Relation(e.subject, NEAR, e.object) for e in edges]
+        )
     return SceneGraph(graph.nodes, projected_edges(graph, "touching"))
 
 
