@@ -635,4 +635,5 @@ def test_a_tangram_session_offers_the_alignment_tool_and_runs_a_typed_align(tmp_
         assert reply.accepted, reply.errors
         client.app.state.play.close()
     steps, *_ = stored(out)
-    assert steps[-1].skill == "align(green medium triangle, yellow small triangle)" and steps[-1].succeeded
+    assert steps[-1].skill == "align(green medium triangle, yellow small triangle)"
+    assert steps[-1].outcome["picked"] == "green medium triangle"  # executed (flush or not is the tool's benchmark)

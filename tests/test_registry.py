@@ -66,12 +66,22 @@ def test_ive_lists_every_registry_with_its_built_ins():
     by_registry: dict[str, dict[str, dict]] = {}
     for entry in entries:
         by_registry.setdefault(entry["registry"], {})[entry["name"]] = entry
-    assert sorted(by_registry) == ["methods", "models", "oracles", "presets", "shapes", "tools", "worlds"]
+    assert sorted(by_registry) == [
+        "methods",
+        "models",
+        "oracles",
+        "presets",
+        "shapes",
+        "tools",
+        "vocabularies",
+        "worlds",
+    ]
     assert list(by_registry["presets"]) == ["vima5", "vima4", "tangram"]
     assert {"block", "heart", "large triangle", "parallelogram"} <= set(by_registry["shapes"])
     assert {"ive", "random", "rule", "sac-rnd"} <= set(by_registry["methods"])
     assert list(by_registry["tools"]) == ["relation", "grid", "arrange", "rotate", "align"]
     assert {"tangram", "tangram-contact"} <= set(by_registry["oracles"])
+    assert list(by_registry["vocabularies"]) == ["objects", "tangram"]
     assert by_registry["oracles"]["coarse"]["doc"] == "Stacked On; Near under 2 cm"
     assert by_registry["tools"]["grid"]["doc"].startswith("move(obj_a, GRID_ID): ")
     assert {"openai", "replay", "llamacpp"} <= set(by_registry["models"])

@@ -81,6 +81,22 @@ def test_a_piece_is_picked_and_turned_about_z_only(tangram):
     assert abs(roll) < 0.02 and abs(pitch) < 0.02
 
 
+def test_a_piece_dropped_half_over_another_stays_level_rather_than_tipping_onto_its_edge(tangram):
+    """Flat shapes turn about z only (`register_shape(flat=True)`): dropped with its centre over another
+    piece's edge, a thin piece rests level on it instead of tipping (most did, before)."""
+    names = tangram.objects
+    for a, b in zip(names, names[1:] + names[:1], strict=True):
+        seen = perceive(tangram.observe(), tangram.workspace).objects
+        if not (seen[a].visible and seen[b].visible):
+            continue
+        x0, x1, y0, y1 = seen[b].bbox
+        tangram.pick_place(seen[a].pick_point[:2], (x1, (y0 + y1) / 2))
+        pose = tangram.object_poses()[a]
+        assert pose.extent_max[2] - pose.extent_min[2] < HEIGHT + 0.003, f"{a} tipped over {b}"
+        x, y, _, _ = pose.orientation
+        assert math.hypot(x, y) < 0.01, a  # no turn about a horizontal axis
+
+
 def test_a_pieces_outline_from_the_top_camera_has_its_corners(tangram):
     perception = perceive(tangram.observe(), tangram.workspace)
     for name in tangram.objects:
