@@ -10,18 +10,21 @@ from ive.agent.prompting import (
     PromptError,
     action_history_block,
     action_sequence_example,
+    allowed_relations,
     feedback_block,
     load_template,
     objects_block,
     placeholders,
     qna_block,
     relations_block,
+    relations_example,
     render,
     scene_graph_history_block,
     transition_history_block,
 )
 from ive.agent.types import Feedback, Proposal, Transition, Verdict
 from ive.scene import NEAR, STACKED_ON, RelationVocabulary, SceneGraph
+from ive.scene.graph import DEFAULT_RELATIONS
 from ive.tools import DEFAULT_TOOLS, parse_skills
 
 OBJECTS = ["yellow block", "white heart", "red round"]
@@ -35,7 +38,8 @@ def full_values(template: str) -> dict[str, str]:
 
 
 def test_each_prompt_has_the_papers_placeholders():
-    assert placeholders("describer") == {"GLOBAL_OBJECTS_HERE", "QNA_FOR_OBJECT_RELATION"}
+    ours = {"ALLOWED_RELATIONS", "RELATIONS_EXAMPLE"}  # ive's: the paper's relation text, or another task's
+    assert placeholders("describer") == {"GLOBAL_OBJECTS_HERE", "QNA_FOR_OBJECT_RELATION", *ours}
     assert placeholders("explorer") == {
         "NUM_STEPS_HERE",
         "GLOBAL_OBJECTS_HERE",
@@ -45,6 +49,7 @@ def test_each_prompt_has_the_papers_placeholders():
         "ACTION_HISTORY",
         "ACTION_SEQUENCE_EXAMPLE",
         "SCENEGRAPH_RELATIONS",
+        *ours,
     }
     assert placeholders("verifier") == {"ACTION_TYPES", "TRANSITION_HISTORY"}
 
@@ -54,7 +59,6 @@ def test_each_prompt_has_the_papers_placeholders():
     [
         ("describer", "You are an expert image analyzer tasked with identifying the **exact** placement"),
         ("describer", "Do not assign more than one relation for the same object pair `(new_object, existing_object)`"),
-        ("describer", "Relations: <obj_a, Near, obj_b>, <obj_b, Near obj_c>, <obj_d, Stacked On, obj_c>, ..."),
         ("explorer", "You are an expert spatial planner. Given the Current Image, your job is to generate a sequence"),
         ("explorer", "- You should provide at most `<NUM_STEPS_HERE>` actions."),
         ("explorer", "<start_desired_scene_graph>\nNodes: obj_a, obj_b, ...\n"),
@@ -66,6 +70,28 @@ def test_each_prompt_has_the_papers_placeholders():
 )
 def test_templates_keep_the_papers_text(template, sentence):
     assert sentence in load_template(template)
+
+
+PAPER_RELATION_LINES = (
+    "    - **Stacked On**: Object A is physically resting on Object B. This requires clear direct contact-Object A is "
+    "visibly supported by Object B from below.\n"
+    "    - **Near**: Object A is positioned close to Object B without being stacked. Use this only when the objects "
+    "are almost touching.\n"
+)
+
+
+def test_the_papers_relations_fill_the_relation_slots_word_for_word():
+    assert allowed_relations(DEFAULT_RELATIONS) + "\n" == PAPER_RELATION_LINES
+    assert (
+        relations_example(DEFAULT_RELATIONS)
+        == "<obj_a, Near, obj_b>, <obj_b, Near obj_c>, <obj_d, Stacked On, obj_c>, ..."
+    )
+    tangram = RelationVocabulary((STACKED_ON, "Edge Contact"), frozenset({"Edge Contact"}))
+    assert "**Edge Contact**: Object A lies flat beside Object B" in allowed_relations(tangram)
+    assert (
+        relations_example(tangram)
+        == "<obj_a, Edge Contact, obj_b>, <obj_b, Edge Contact, obj_c>, <obj_d, Stacked On, obj_c>, ..."
+    )
 
 
 @pytest.mark.parametrize("template", TEMPLATES)

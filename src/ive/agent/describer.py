@@ -15,7 +15,7 @@ from ive.world import Observation
 from .conversation import Conversation, OnCall
 from .images import view_images, with_images_note
 from .parsing import read_describer_reply
-from .prompting import objects_block, qna_block, render
+from .prompting import allowed_relations, objects_block, qna_block, relations_example, render
 from .scene_text import SceneText
 from .types import ModelCall
 
@@ -60,7 +60,11 @@ class VLMDescriber:
         """The rendered describer prompt (the same for every observation of a scene)."""
         objects = self.objects
         return render(
-            "describer", global_objects_here=objects_block(objects), qna_for_object_relation=qna_block(objects)
+            "describer",
+            global_objects_here=objects_block(objects),
+            qna_for_object_relation=qna_block(objects),
+            allowed_relations=allowed_relations(self.relations),
+            relations_example=relations_example(self.relations),
         )
 
     def turn(self, observation: Observation) -> tuple[str, tuple[ImagePart, ...]]:

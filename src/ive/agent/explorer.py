@@ -21,10 +21,12 @@ from .parsing import parse_explorer_reply
 from .prompting import (
     action_history_block,
     action_sequence_example,
+    allowed_relations,
     feedback_block,
     graph_block,
     objects_block,
     relations_block,
+    relations_example,
     render,
     scene_graph_history_block,
 )
@@ -100,6 +102,8 @@ class VLMExplorer:
             action_history=action_history_block(context.action_history),
             action_sequence_example=action_sequence_example(self.tools),
             scenegraph_relations=relations_block(self.relations),
+            allowed_relations=allowed_relations(self.relations),
+            relations_example=relations_example(self.relations),
         )
         if self.scene_text is not None:
             text = f"{text.rstrip()}\n---\n{self.scene_text.scene(context.observation)}"

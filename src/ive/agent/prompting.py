@@ -6,9 +6,10 @@ into them from scene graphs, skills and transitions. It knows nothing of models 
 
 Placeholders by template (the paper's appendix "Prompts for IVE"):
 
-- ``describer``: GLOBAL_OBJECTS_HERE, QNA_FOR_OBJECT_RELATION
+- ``describer``: GLOBAL_OBJECTS_HERE, QNA_FOR_OBJECT_RELATION, and ive's ALLOWED_RELATIONS, RELATIONS_EXAMPLE
 - ``explorer``: NUM_STEPS_HERE, GLOBAL_OBJECTS_HERE, ACTION_TYPES, CURRENT_SCENE_GRAPH,
-  SCENEGRAPH_HISTORY, ACTION_HISTORY, ACTION_SEQUENCE_EXAMPLE, SCENEGRAPH_RELATIONS
+  SCENEGRAPH_HISTORY, ACTION_HISTORY, ACTION_SEQUENCE_EXAMPLE, SCENEGRAPH_RELATIONS, and ive's
+  ALLOWED_RELATIONS, RELATIONS_EXAMPLE (the paper's Stacked On / Near text for its relations; `allowed_relations`)
 - ``verifier``: ACTION_TYPES, TRANSITION_HISTORY
 - ive's own additions: ``explorer_feedback`` (VERIFIER_FEEDBACK), ``verifier_plan``
   (CURRENT_SCENE_GRAPH, DESIRED_SCENE_GRAPH, ACTION_SEQUENCE), ``reask`` (PARSE_ERROR), and for a
@@ -23,7 +24,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from functools import cache
 from importlib import resources
 
-from ive.scene.graph import RelationVocabulary, SceneGraph
+from ive.scene.graph import NEAR, STACKED_ON, RelationVocabulary, SceneGraph
 from ive.scene.memory import Retrieved, TransitionRecord
 from ive.tools.skills import Skill, ToolRegistry
 
@@ -110,6 +111,44 @@ def qna_block(objects: Iterable[str]) -> str:
             rule,
         ]
     return "\n".join(parts)
+
+
+RELATION_DEFINITIONS: dict[str, str] = {
+    STACKED_ON: (
+        "Object A is physically resting on Object B. This requires clear direct contact-Object A is visibly "
+        "supported by Object B from below."
+    ),
+    NEAR: (
+        "Object A is positioned close to Object B without being stacked. Use this only when the objects are almost "
+        "touching."
+    ),
+    "Edge Contact": (
+        "Object A lies flat beside Object B with one of its straight edges against one of Object B's, touching "
+        "along most of the shorter edge (tangram pieces fitted together). Pieces merely close have no relation."
+    ),
+}
+"""What each relation means, as the prompts define it to a model: the paper's words for Stacked On and Near, ive's
+for the tangram's Edge Contact (`ive.perception.TANGRAM_MODEL_RELATIONS`); add one for a vocabulary of your own."""
+
+PAPER_RELATIONS_EXAMPLE = "<obj_a, Near, obj_b>, <obj_b, Near obj_c>, <obj_d, Stacked On, obj_c>, ..."
+"""The paper's example relations line, as it wrote it."""
+
+
+def allowed_relations(relations: RelationVocabulary) -> str:
+    """The prompts' "Allowed Relations" list: each relation of `relations` with its definition
+    (`RELATION_DEFINITIONS`); for the paper's two, the paper's two lines."""
+    return "\n".join(
+        f"    - **{name}**: {RELATION_DEFINITIONS.get(name, 'a relation of this task.')}" for name in relations.names
+    )
+
+
+def relations_example(relations: RelationVocabulary) -> str:
+    """The example relations line of the output formats: the paper's, or the same shape over `relations`."""
+    if tuple(relations.names) == (STACKED_ON, NEAR):
+        return PAPER_RELATIONS_EXAMPLE
+    side = next((name for name in relations.names if name != STACKED_ON), relations.names[0])
+    stack = STACKED_ON if STACKED_ON in relations.names else side
+    return f"<obj_a, {side}, obj_b>, <obj_b, {side}, obj_c>, <obj_d, {stack}, obj_c>, ..."
 
 
 def relations_block(relations: RelationVocabulary) -> str:
