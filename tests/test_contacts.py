@@ -10,7 +10,15 @@ from ive.agent.symbolic import Imagined, SkillEffectModel
 from ive.methods import config_for
 from ive.methods.loop.config import LoopAgent
 from ive.methods.loop.wiring import paper_graph
-from ive.perception import CONTACT_RELATIONS, EDGE_CONTACT, VOCABULARIES, perceive, project, projected_edges
+from ive.perception import (
+    CONTACT_RELATIONS,
+    EDGE_CONTACT,
+    TANGRAM_MODEL_RELATIONS,
+    VOCABULARIES,
+    perceive,
+    project,
+    projected_edges,
+)
 from ive.perception.contacts import edge_contact, side_kinds
 from ive.perception.relations import contact_relations_from, perched_on, relations_from
 from ive.runs.config import ConfigError
@@ -94,7 +102,9 @@ def test_a_contact_graph_has_contacts_and_stacks_only_and_reads_as_contacts_with
     assert set(projected_edges(graph, "stacks")) == {("d", STACKED_ON, "c")}
     assert project(graph, "detail") is graph
     assert project(graph, "contact").relations is CONTACT_RELATIONS
-    assert set(paper_graph(graph).edges) == {("a", NEAR, "b"), ("b", NEAR, "c"), ("d", STACKED_ON, "c")}
+    shown = paper_graph(graph)  # what a model reads: Stacked On and Edge Contact, without kinds
+    assert shown.relations is TANGRAM_MODEL_RELATIONS
+    assert set(shown.edges) == {("a", EDGE_CONTACT, "b"), ("b", EDGE_CONTACT, "c"), ("d", STACKED_ON, "c")}
 
 
 def test_a_piece_perched_on_anothers_edge_is_seen_stacked_on_it_where_footprints_barely_overlap():

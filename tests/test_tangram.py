@@ -245,7 +245,7 @@ The large triangle's leg against the square's side is a contact not seen yet.
 <end_scratch_pad>
 <start_desired_scene_graph>
 Nodes: red large triangle, purple square
-Relations: <red large triangle, Near, purple square>
+Relations: <red large triangle, Edge Contact, purple square>
 <end_desired_scene_graph>
 <start_action_sequence>
 align(red large triangle, purple square)
@@ -254,18 +254,21 @@ align(red large triangle, purple square)
 
 def test_a_models_recorded_align_reply_is_parsed_shown_in_its_prompt_and_run(tangram):
     from ive.agent import ExplorerContext, VLMExplorer
-    from ive.perception import describe_relations
+    from ive.perception import TANGRAM_MODEL_RELATIONS, describe_relations
     from ive.testing import ScriptedChatModel
 
     box = tool_box(["relation", "grid", "arrange", "align"], tangram.workspace)
     model = ScriptedChatModel([ALIGN_REPLY])
     observation = tangram.observe()
-    explorer = VLMExplorer(model, tangram.objects, tools=box)
+    explorer = VLMExplorer(model, tangram.objects, tools=box, relations=TANGRAM_MODEL_RELATIONS)
     seen = describe_relations(observation, workspace=tangram.workspace)
     proposal = explorer.propose(ExplorerContext(seen, observation))
     assert [str(s) for s in proposal.skills] == ["align(red large triangle, purple square)"]
+    assert ("purple square", "Edge Contact", "red large triangle") in proposal.desired.edges
     prompt = model.requests[0].messages[0].text
     assert "`align(obj_a, obj_b)`" in prompt and "flush against an edge of obj_b" in prompt
+    assert "- **Edge Contact**: Object A lies flat beside Object B" in prompt and "**Near**" not in prompt
+    assert "Scene Graph Representation ([Stacked On, Edge Contact]) may differ" in prompt
     outcome = ActionTools(tangram, tangram.workspace, seed=0, tools=box).execute(proposal.skills[0])
     assert outcome.result is not None and outcome.result.picked == "red large triangle"
 
@@ -285,3 +288,39 @@ def test_a_tangram_run_is_evaluated_reported_and_exported(finished_run, tmp_path
     exported = runner.invoke(app, ["export", str(run), "--out", str(tmp_path / "lerobot")])
     assert exported.exit_code == 0, exported.output
     assert (tmp_path / "lerobot" / "meta" / "info.json").is_file()
+
+
+TANGRAM_DESCRIBER_REPLY = """[Step 3: Final Scene Graph Output]
+<start_graph>
+Nodes: blue large triangle, cyan parallelogram, green medium triangle, orange small triangle, purple square, \
+red large triangle, yellow small triangle
+Relations: <purple square, Edge Contact, blue large triangle>, <orange small triangle, Stacked On, cyan parallelogram>
+<end_graph>"""
+
+
+def test_a_tangram_run_asks_its_models_for_the_tangrams_relations(tangram):
+    """The paper's prompts, adapted: with ``--preset tangram`` a model describer is asked for Stacked On and Edge
+    Contact (defined in its prompt) and its reply is read in them; the perception describer a model explorer
+    reads writes the same relations; the paper's two are untouched elsewhere."""
+    from ive.methods import config_for
+    from ive.methods.loop.wiring import build_loop
+    from ive.perception import TANGRAM_MODEL_RELATIONS, VOCABULARIES
+    from ive.scene.memory import Memory
+    from ive.testing import ScriptedChatModel
+
+    agent = config_for("ive", preset="tangram").agent
+    memory = Memory(relations=VOCABULARIES["tangram"].relations)
+    describer_model = ScriptedChatModel([TANGRAM_DESCRIBER_REPLY])
+    loop = build_loop(agent, tangram, memory, models={"describer": describer_model, "explorer": ScriptedChatModel([])})
+    graph = loop.describer.describe(tangram.observe())
+    assert graph.relations is TANGRAM_MODEL_RELATIONS
+    assert set(graph.edges) == {
+        ("blue large triangle", "Edge Contact", "purple square"),
+        ("orange small triangle", "Stacked On", "cyan parallelogram"),
+    }
+    prompt = describer_model.requests[0].messages[0].text
+    assert "- **Edge Contact**: " in prompt and "**Near**" not in prompt
+    assert "Relations: <obj_a, Edge Contact, obj_b>" in prompt
+    assert loop.explorer.relations is TANGRAM_MODEL_RELATIONS
+    only_explorer = build_loop(agent, tangram, memory, models={"explorer": ScriptedChatModel([])})
+    assert only_explorer.describer.describe(tangram.observe()).relations is TANGRAM_MODEL_RELATIONS

@@ -35,10 +35,11 @@ from ive.perception.relations import (
     VOCABULARIES,
     direction_of,
     distance_class,
+    model_graph,
     projections,
     relations_from,
 )
-from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
+from ive.scene.graph import DEFAULT_RELATIONS, NEAR, STACKED_ON, Relation, SceneGraph
 from ive.scene.memory import Memory
 from ive.scene.stacks import above, below, is_topmost, stack_height, top_of_stack
 from ive.tools import (
@@ -65,9 +66,9 @@ DISTANCE_BONUS = 0.01
 
 
 class PerceptionDescriber:
-    """Scene Describer from perception: Stacked On / Near measured in the top RGB-D view, or, `detailed`, in
-    one of the agent's finer vocabularies by name (`ive.perception.VOCABULARIES`: ``objects``, directions and
-    distance classes; ``tangram``, edge contacts besides)."""
+    """Scene Describer from perception in one of the agent's vocabularies by name (`ive.perception.VOCABULARIES`:
+    ``objects``, directions and distance classes; ``tangram``, edge contacts): `detailed`, in all of it (for the
+    offline reasoner), else in the relations a model reads (Stacked On / Near; the tangram's Edge Contact)."""
 
     def __init__(
         self,
@@ -85,6 +86,8 @@ class PerceptionDescriber:
         perception = perceive(observation, self.workspace)
         if self.detailed:
             return self.vocabulary.describe(perception, self.objects)
+        if self.vocabulary.model_relations is not DEFAULT_RELATIONS:  # what a model reads: the tangram's contacts
+            return model_graph(self.vocabulary.describe(perception, self.objects))
         return relations_from(perception, self.objects)
 
 

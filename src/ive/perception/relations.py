@@ -49,7 +49,7 @@ from ive.perception.geometry import ObjectGeometry, Perception, perceive
 from ive.perception.masks import dilate
 from ive.perception.polygons import outline
 from ive.registry import Registry
-from ive.scene.graph import NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
+from ive.scene.graph import DEFAULT_RELATIONS, NEAR, STACKED_ON, Relation, RelationVocabulary, SceneGraph
 from ive.world import DEFAULT_WORKSPACE, DIRECTIONS, Observation, Workspace
 
 STACK_MIN_OVERLAP = 0.1
@@ -90,6 +90,10 @@ CONTACT_RELATIONS = RelationVocabulary(
 )
 """The tangram's vocabulary: Stacked On, and edge contact with its kind (or, read coarser or imagined,
 without); Near too, which its describer does not write but the paper's graphs (a model's) hold."""
+
+TANGRAM_MODEL_RELATIONS = RelationVocabulary(names=(STACKED_ON, EDGE_CONTACT), symmetric=frozenset({EDGE_CONTACT}))
+"""The tangram's relations as a model reads and writes them (the prompts define them): Stacked On and Edge
+Contact, without kinds."""
 
 CONTACT_RESOLUTIONS = ("stacks", "contact", "detail")
 """How finely `project` reads a contact graph: Stacked On only; the pairs in edge contact, without kinds;
@@ -205,11 +209,14 @@ def _contact_kind(a: str, b: str, perception: Perception, outlines: dict[str, np
 @dataclass(frozen=True)
 class AgentVocabulary:
     """One of the agent's own relation vocabularies: its relations, how perception describes a view in it
-    (``describe(perception, names)``), and one line on what it says."""
+    (``describe(perception, names)``), one line on what it says, and the coarser relations a model is asked
+    for and shown instead (`model_relations`: a graph of it read at `model_resolution`, `model_graph`)."""
 
     relations: RelationVocabulary
     describe: Callable[[Perception, Sequence[str]], SceneGraph]
     description: str
+    model_relations: RelationVocabulary = DEFAULT_RELATIONS
+    model_resolution: str = "touching"
 
 
 VOCABULARIES: Registry[AgentVocabulary] = Registry("vocabulary", lambda vocabulary: vocabulary.description)
@@ -222,14 +229,34 @@ def register_vocabulary(
     relations: RelationVocabulary,
     describe: Callable[[Perception, Sequence[str]], SceneGraph],
     description: str,
+    *,
+    model_relations: RelationVocabulary = DEFAULT_RELATIONS,
+    model_resolution: str = "touching",
 ) -> AgentVocabulary:
-    """Make a vocabulary of the agent's known by name: `describe` returns graphs over `relations`."""
-    return VOCABULARIES.register(name, AgentVocabulary(relations, describe, description), stacklevel=2)
+    """Make a vocabulary of the agent's known by name: `describe` returns graphs over `relations`; a model is
+    asked for `model_relations`, and shown the agent's graphs read at `model_resolution` (`AgentVocabulary`)."""
+    vocabulary = AgentVocabulary(relations, describe, description, model_relations, model_resolution)
+    return VOCABULARIES.register(name, vocabulary, stacklevel=2)
+
+
+def vocabulary_of(graph: SceneGraph) -> AgentVocabulary | None:
+    """The registered vocabulary `graph` is in, or None (a model's graph, the paper's Stacked On / Near)."""
+    return next((v for v in VOCABULARIES.values() if graph.relations is v.relations), None)
 
 
 def is_agent_graph(graph: SceneGraph) -> bool:
     """Whether `graph` is in one of the agent's registered vocabularies (not the paper's Stacked On / Near)."""
-    return any(graph.relations is vocabulary.relations for vocabulary in VOCABULARIES.values())
+    return vocabulary_of(graph) is not None
+
+
+def model_graph(graph: SceneGraph) -> SceneGraph:
+    """`graph` as a model is shown it: an agent's graph read at its vocabulary's `model_resolution`, in its
+    `model_relations` (the objects' vocabulary: Stacked On, and Near for touching pairs; the tangram's: Stacked
+    On and Edge Contact); any other graph as it is."""
+    vocabulary = vocabulary_of(graph)
+    if vocabulary is None:
+        return graph
+    return SceneGraph(graph.nodes, projected_edges(graph, vocabulary.model_resolution), vocabulary.model_relations)
 
 
 register_vocabulary(
@@ -243,6 +270,8 @@ register_vocabulary(
     CONTACT_RELATIONS,
     contact_relations_from,
     "Stacked On; pieces touching edge to edge, with their sides (long, short), flush or offset",
+    model_relations=TANGRAM_MODEL_RELATIONS,
+    model_resolution="contact",
 )
 
 

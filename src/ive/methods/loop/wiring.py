@@ -19,9 +19,9 @@ from ive.agent.symbolic import (
 )
 from ive.agent.types import Describer, ModelCall, Transition, Verdict, Verifier, VerifierContext
 from ive.models.base import ChatModel
-from ive.perception.relations import CONTACT_RELATIONS, is_agent_graph, projected_edges
+from ive.perception.relations import VOCABULARIES, model_graph
 from ive.runs.config import ConfigError
-from ive.scene.graph import NEAR, STACKED_ON, Relation, SceneGraph
+from ive.scene.graph import SceneGraph
 from ive.scene.memory import Memory
 from ive.tools import ActionTools, ToolBox, tool_box
 from ive.world import GroundTruth, ModelViewRobot, Workspace
@@ -132,9 +132,10 @@ def _vlm_modules(
     from ive.sim import grid_overlay
 
     text = SceneText(objects, workspace) if agent.scene_as_text else None  # a text-only model: no images
+    relations = VOCABULARIES[agent.vocabulary].model_relations  # what a model is asked for: Stacked On, Near, ...
     if "describer" in models:
-        grammar = describer_grammar(objects) if accepts_grammar(models["describer"]) else None
-        describer = VLMDescriber(models["describer"], objects, grammar=grammar, scene_text=text)
+        grammar = describer_grammar(objects, relations.names) if accepts_grammar(models["describer"]) else None
+        describer = VLMDescriber(models["describer"], objects, relations, grammar=grammar, scene_text=text)
     verifier: Verifier | None = None
     if "verifier" in models and agent.use_verifier:
         grammar = verifier_grammar() if accepts_grammar(models["verifier"]) else None
@@ -146,13 +147,15 @@ def _vlm_modules(
     explorer = None
     if "explorer" in models:
         model = models["explorer"]
-        grammar = explorer_grammar(objects, tools=box, max_skills=agent.max_skills) if accepts_grammar(model) else None
+        grammar = None
+        if accepts_grammar(model):
+            grammar = explorer_grammar(objects, relations.names, tools=box, max_skills=agent.max_skills)
 
         def grid(observation):  # over the top view as the model is shown it (`image_size`), lines scaled to it
             return grid_overlay(observation.model_view("top"), workspace)
 
         explorer = VLMExplorer(
-            model, objects, box, agent.max_skills, grid_renderer=grid, grammar=grammar, scene_text=text
+            model, objects, box, agent.max_skills, relations, grid_renderer=grid, grammar=grammar, scene_text=text
         )
     return describer, verifier, explorer
 
@@ -160,8 +163,9 @@ def _vlm_modules(
 class PaperGraphs:
     """A model Verifier shown the paper's graphs (Stacked On, Near) in a loop whose graphs are the agent's
     detailed ones (an offline explorer's, described by perception): each graph of its context (current,
-    desired, every transition's) is read at the ``touching`` resolution (`ive.perception.relations.project`),
-    which is exactly what the plain perception describer writes. Its calls are the wrapped verifier's."""
+    desired, every transition's) is read as a model reads graphs (`paper_graph`: for the objects' vocabulary
+    at the ``touching`` resolution, exactly what the plain perception describer writes). Its calls are the
+    wrapped verifier's."""
 
     def __init__(self, verifier: Any) -> None:
         self.verifier = verifier
@@ -188,16 +192,10 @@ def paper_graph(graph: None) -> None: ...
 
 
 def paper_graph(graph: SceneGraph | None) -> SceneGraph | None:
-    """`graph` in the paper's vocabulary: a detailed graph read at the ``touching`` resolution (Stacked On, and
-    Near for touching pairs), any other graph as it is."""
-    if graph is None or not is_agent_graph(graph):
-        return graph
-    if graph.relations is CONTACT_RELATIONS:  # the tangram's: pieces in edge contact touch
-        edges = projected_edges(graph, "contact")
-        return SceneGraph(
-            graph.nodes, [e if e.relation == STACKED_ON else Relation(e.subject, NEAR, e.object) for e in edges]
-        )
-    return SceneGraph(graph.nodes, projected_edges(graph, "touching"))
+    """`graph` in the relations a model reads (`ive.perception.model_graph`): a detailed graph read at the
+    ``touching`` resolution (Stacked On, and Near for touching pairs), a tangram graph as Stacked On and Edge
+    Contact, any other graph as it is."""
+    return None if graph is None else model_graph(graph)
 
 
 def open_model(spec: str, out: Path | None, *, timeout: float | None = None, retries: int | None = None) -> ChatModel:
