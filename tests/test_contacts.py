@@ -146,6 +146,9 @@ def test_the_tangram_preset_brings_its_tools_and_vocabulary_unless_a_run_names_i
     own = config_for("rule", preset="tangram", tools=("align",), vocabulary="objects").agent
     assert (own.tools, own.vocabulary) == (("align",), "objects")
     assert config_for("ive", preset="vima5").agent.vocabulary == "objects"
+    assert config_for("random", preset="tangram").world.oracle == "tangram"  # its evaluation oracle too
+    assert config_for("random", preset="tangram", oracle="coarse").world.oracle == "coarse"
+    assert config_for("ive", preset="vima5").world.oracle == "coarse"
     assert config_for("human-novice", preset="tangram").agent.tools == ("align", "grid", "arrange")
     assert not hasattr(config_for("sac-rnd", preset="tangram").agent, "vocabulary")
 
@@ -153,3 +156,13 @@ def test_the_tangram_preset_brings_its_tools_and_vocabulary_unless_a_run_names_i
 def test_an_unknown_vocabulary_is_a_clear_error():
     with pytest.raises(ConfigError, match="unknown vocabulary 'nope'; known: objects, tangram"):
         LoopAgent(vocabulary="nope").check()
+
+
+def test_the_rule_explorer_draws_among_the_changes_its_tool_box_can_make():
+    from ive.agent.baselines import RuleExplorer
+    from ive.tools import DEFAULT_TOOLS
+
+    with TabletopEnv(preset="tangram", seed=0) as env:
+        tangram = RuleExplorer(env.objects, tools=tool_box(["align", "grid", "arrange"], env.workspace))
+        assert tangram.changes == ("away", "touch")
+        assert RuleExplorer(env.objects, tools=DEFAULT_TOOLS).changes == ("stack", "near", "away")

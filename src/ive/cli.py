@@ -152,8 +152,12 @@ def explore(
         str, typer.Option(help="Interactions per episode before a new seeded layout.", metavar="INTEGER")
     ] = "100",
     oracle: Annotated[
-        str, typer.Option(help="Evaluation oracle: coarse (default), near4, near8, direction, fine, direction8.")
-    ] = "coarse",
+        str | None,
+        typer.Option(
+            help="Evaluation oracle (`ive list oracles`): the preset's (tangram for --preset tangram), else coarse.",
+            show_default=False,
+        ),
+    ] = None,
     frames: Annotated[bool, typer.Option(help="Save both camera views of every interaction as PNG.")] = True,
     pretrain_steps: Annotated[
         int | None, typer.Option(help="RL agents only: reward-free training steps before the recorded budget.")
@@ -268,11 +272,11 @@ def explore(
                 kind=world,
                 preset=None if preset in (None, "none") else preset,
                 n_objects=n_objects,
-                oracle=oracle,
                 seed=seed,
                 steps=_whole("steps", steps),
                 episode_length=_whole("episode-length", episode_length),
                 save_frames=frames,
+                **({"oracle": oracle} if oracle is not None else {}),
                 **chosen,
             )
             if out is not None:
@@ -609,8 +613,12 @@ def compare(
     episode_length: Annotated[int, typer.Option(help="Interactions per episode before a new seeded layout.")] = 100,
     n_objects: Annotated[int, typer.Option(help="Objects in a random scene (preset 'none'), 3-8.")] = 5,
     oracle: Annotated[
-        str, typer.Option(help="Evaluation oracle: coarse (default), near4, near8, direction, fine, direction8.")
-    ] = "coarse",
+        str | None,
+        typer.Option(
+            help="Evaluation oracle (`ive list oracles`): the preset's (tangram for --preset tangram), else coarse.",
+            show_default=False,
+        ),
+    ] = None,
     pretrain_steps: Annotated[
         int, typer.Option(help="RL baselines only: reward-free training steps before the recorded budget.")
     ] = 0,
@@ -703,7 +711,7 @@ def compare(
                 on_progress=update,
                 options={
                     "n_objects": n_objects,
-                    "oracle": oracle,
+                    **({"oracle": oracle} if oracle is not None else {}),
                     **limits,
                     **_model_views(scene_as_text, image_size),
                     **_read_knobs(knobs or {}),

@@ -6,9 +6,10 @@ simulators or models, and neither names a tool: both ask the run's `ToolBox`.
 - `RandomExplorer` (``--agent random``): one uniformly random skill per cycle, no planning: a
   uniform tool, a uniform object, uniform arguments (`ToolBox.sample`).
 - `RuleExplorer` (``--explorer rule``): rules generate the target graph (one random change to the
-  current graph: put a random object On, Near or away from another, or, with a tool box that aligns
-  pieces, against it), and the skill writer turns the change into a skill of the tool box whose effect
-  makes it (`ToolBox.achieving`), as the paper's rule-based variant keeps the model for writing skills.
+  current graph, of those the tool box can make: put a random object On, Near or away from another, or,
+  with a tool box that aligns pieces, against it), and the skill writer turns the change into a skill of
+  the tool box whose effect makes it (`ToolBox.achieving`), as the paper's rule-based variant keeps the
+  model for writing skills.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from ive.scene.stacks import is_topmost, top_of_stack
 from ive.tools import DEFAULT_TOOLS, Beside, Cleared, OnTop, Skill, ToolBox, Touching
 
 CHANGES = {"stack": OnTop, "near": Beside, "away": Cleared, "touch": Touching}
-"""The rule explorer's changes to a graph, and the effect a skill must have to make each (``touch`` only
-where the tool box has such a skill: the tangram's align)."""
+"""The rule explorer's changes to a graph, and the effect a skill must have to make each; it draws among those
+its tool box has a skill for (``touch``: the tangram's align)."""
 
 
 class RandomExplorer:
@@ -56,8 +57,9 @@ class RuleExplorer:
         self.objects = tuple(objects)
         self.tools = tools
         self.rng = np.random.default_rng(seed)
-        aligns = len(self.objects) > 1 and tools.achieving(Touching, self.objects[0], self.objects)
-        self.changes = tuple(c for c in CHANGES if c != "touch" or aligns)
+        some = self.objects[0] if self.objects else ""
+        self.changes = tuple(c for c in CHANGES if tools.achieving(CHANGES[c], some, self.objects))
+        """The changes the tool box can make (the tangram's: away and touch, no stack nor beside)."""
 
     def reseed(self, seed: Sequence[int] | int) -> None:
         self.rng = np.random.default_rng(seed)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib.util
 import re
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -25,6 +25,7 @@ if TYPE_CHECKING:
     from ive.models.base import ChatModel
     from ive.runs.recorder import OnProgress, Recorder
     from ive.runs.store import RunStore
+    from ive.sim.scene import Preset
     from ive.tools import ToolBox
     from ive.world import GroundTruth
 
@@ -295,7 +296,11 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     False
     """
     run = {k: options.pop(k) for k in _RUN_FIELDS if k in options}
-    world = WorldConfig(**{k: options.pop(k) for k in _WORLD_FIELDS if k in options})
+    world_options = {k: options.pop(k) for k in _WORLD_FIELDS if k in options}
+    world = WorldConfig(**world_options)
+    preset = _preset(world)
+    if "oracle" not in world_options and preset is not None and preset.oracle:
+        world = replace(world, oracle=preset.oracle)
     agent = parse_method(method)
     if options:
         agent = agent.replace(**options)
@@ -303,14 +308,20 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     return ExploreConfig(agent=with_preset_defaults(agent, world, options), world=world, **run)
 
 
-def with_preset_defaults(agent: AgentConfig, world: WorldConfig, given: Mapping[str, Any] = {}) -> AgentConfig:
-    """`agent` with what the tabletop preset brings (`ive.sim.Preset`: its tools, its relation vocabulary) in
-    the fields of its own it has and `given` does not set; ``--preset tangram`` brings the align tool so."""
+def _preset(world: WorldConfig) -> Preset | None:
+    """The tabletop preset `world` names, or None (another world, a random scene, a name ive does not know)."""
     if world.kind != "tabletop" or world.preset is None:
-        return agent
+        return None
     from ive.sim.scene import PRESETS
 
-    preset = PRESETS.get(world.preset)
+    return PRESETS.get(world.preset)
+
+
+def with_preset_defaults(agent: AgentConfig, world: WorldConfig, given: Mapping[str, Any] = {}) -> AgentConfig:
+    """`agent` with what the tabletop preset brings (`ive.sim.Preset`: its tools, its relation vocabulary) in
+    the fields of its own it has and `given` does not set; ``--preset tangram`` brings the align tool so
+    (`config_for` also takes the preset's evaluation oracle where none is given)."""
+    preset = _preset(world)
     if preset is None:
         return agent
     brought = {"tools": preset.tools or None, "vocabulary": preset.vocabulary}

@@ -42,15 +42,16 @@ class SceneError(ValueError):
 
 @dataclass(frozen=True)
 class Preset:
-    """A named scene: its objects, one line on what it is, and what the agent should bring to it when a run
-    does not say: its action tools by name (`tools`; empty: the paper's) and its relation vocabulary
-    (`vocabulary`, one of `ive.perception.VOCABULARIES`; None: the default). Names only: the scene knows
-    nothing of tools or agents."""
+    """A named scene: its objects, one line on what it is, and what a run on it uses when it does not say: the
+    agent's action tools by name (`tools`; empty: the paper's), its relation vocabulary (`vocabulary`, one of
+    `ive.perception.VOCABULARIES`; None: the default) and the evaluation oracle (`oracle`; None: ``coarse``).
+    Names only: the scene knows nothing of tools or agents."""
 
     objects: tuple[ObjectSpec, ...]
     description: str
     tools: tuple[str, ...] = ()
     vocabulary: str | None = None
+    oracle: str | None = None
 
 
 PRESETS: Registry[Preset] = Registry("preset", lambda preset: preset.description)
@@ -65,14 +66,15 @@ def register_preset(
     *,
     tools: Sequence[str] = (),
     vocabulary: str | None = None,
+    oracle: str | None = None,
 ) -> Preset:
-    """Make a scene of one's own known by name (`--preset NAME`); its objects must have distinct names. `tools`
-    and `vocabulary` are what a run on it uses unless it names its own (`Preset`)."""
+    """Make a scene of one's own known by name (`--preset NAME`); its objects must have distinct names. `tools`,
+    `vocabulary` and `oracle` are what a run on it uses unless it names its own (`Preset`)."""
     specs = tuple(objects)
     names = [spec.name for spec in specs]
     if len(set(names)) != len(names) or not specs:
         raise SceneError(f"a preset needs objects with distinct names; {name!r} has {names}")
-    return PRESETS.register(name, Preset(specs, description, tuple(tools), vocabulary), stacklevel=2)
+    return PRESETS.register(name, Preset(specs, description, tuple(tools), vocabulary, oracle), stacklevel=2)
 
 
 register_preset(

@@ -81,9 +81,10 @@ def _register() -> None:
     register_preset(
         "tangram",
         objects,
-        f"the seven tangram pieces of a {SIDE * 100:g} cm square (tools align, grid, arrange)",
+        f"the seven tangram pieces of a {SIDE * 100:g} cm square (tools align, grid, arrange; oracle tangram)",
         tools=("align", "grid", "arrange"),  # flat pieces: no stacking, which tips a thin piece onto its edge
         vocabulary="tangram",
+        oracle="tangram",
     )
     register_oracle(TangramOracle("tangram"))
     register_oracle(TangramOracle("tangram-contact", sides=False))
