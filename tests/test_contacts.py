@@ -166,3 +166,21 @@ def test_the_rule_explorer_draws_among_the_changes_its_tool_box_can_make():
         tangram = RuleExplorer(env.objects, tools=tool_box(["align", "grid", "arrange"], env.workspace))
         assert tangram.changes == ("away", "touch")
         assert RuleExplorer(env.objects, tools=DEFAULT_TOOLS).changes == ("stack", "near", "away")
+
+
+def test_sampled_empowerment_draws_the_tangrams_skills_on_a_tangram_run(tmp_path):
+    from ive.methods import explore
+    from ive.methods.evaluate import LoggedRun, sampled_empowerment, scene_tools
+    from ive.tools import DEFAULT_TOOLS
+
+    run_dir = tmp_path / "tangram"
+    explore(config_for("random", preset="tangram", steps=2, seed=0, save_frames=False), run_dir)
+    run = LoggedRun.read(run_dir)
+    with TabletopEnv(preset="tangram", seed=0) as env:
+        assert [tool.name for tool in scene_tools(run, env.workspace).tools] == ["align", "grid", "arrange"]
+    drawn = []
+    sampled_empowerment(run, states=1, skills=6, oracles=["tangram"], execute=lambda w, skill, s: drawn.append(skill))
+    assert {skill.tool for skill in drawn} <= {"align", "grid", "arrange"} and "align" in {s.tool for s in drawn}
+    vima = tmp_path / "vima5"
+    explore(config_for("random", steps=1, seed=0, save_frames=False), vima)
+    assert scene_tools(LoggedRun.read(vima), env.workspace) is DEFAULT_TOOLS

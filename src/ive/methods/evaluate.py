@@ -7,8 +7,8 @@ interaction) and rebuild those states in a world of the run's kind, so nothing i
   from the evaluation graphs of the logged states (pose for pose, with the contacts those poses give).
 - `sampled_empowerment`: the paper's estimate ("we approximate p(s'|a) via sampling and scene graph
   transition statistics"): for a sample of the states the run visited, put the state back, execute
-  K skills drawn from one fixed distribution shared by every method (the random tool selector's
-  draw over the paper's tool vocabulary, `ive.tools.DEFAULT_TOOLS.sample`), record each next
+  K skills drawn from one fixed distribution shared by every method on the scene (the random tool
+  selector's draw over the scene's tools, `scene_tools`: the paper's, or the preset's), record each next
   evaluation graph, and take the capacity of that empirical channel (`ive.metrics.empowerment`,
   Blahut-Arimoto). Unlike the count-based estimate in metrics.json (from the transitions the agent
   happened to take), it does not reward an agent for revisiting states.
@@ -19,11 +19,12 @@ interaction) and rebuild those states in a world of the run's kind, so nothing i
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,9 +35,12 @@ from ive.runs.store import EpisodeRecord, PoseRecord, RunStore, StepRecord
 from ive.runs.summary import METRICS_FILE, entropy_curve, read_metrics
 from ive.scene.graph import SceneGraph
 from ive.tools.skills import Skill
-from ive.world import GroundTruth
+from ive.world import GroundTruth, Workspace
 
 from .worlds import make_world
+
+if TYPE_CHECKING:
+    from ive.tools import ToolBox
 
 SAMPLED_STATES = 16
 """States a run's sampled empowerment is estimated from (drawn uniformly from those it visited)."""
@@ -172,13 +176,24 @@ def _interactions(steps: Sequence[StepRecord], graphs: dict[tuple[int, int], Sce
 
 
 Execute = Callable[[GroundTruth, Skill, int], object]
-"""Executes one skill in a world with a seed (default: `ive.tools.ActionTools` with the paper's tools)."""
+"""Executes one skill in a world with a seed (default: `ive.tools.ActionTools` with the scene's tools)."""
 
 
-def execute_with_tools(world: GroundTruth, skill: Skill, seed: int) -> object:
+def scene_tools(run: LoggedRun, workspace: Workspace) -> ToolBox:
+    """The tool box the sampled skills come from, the same for every method on a scene: the preset's tools where
+    it names them (the tangram's align, grid, arrange), else the paper's."""
+    from ive.tools import DEFAULT_TOOLS, tool_box
+
+    from .registry import preset_of
+
+    preset = preset_of(run.config.world)
+    return tool_box(preset.tools, workspace) if preset is not None and preset.tools else DEFAULT_TOOLS
+
+
+def execute_with_tools(world: GroundTruth, skill: Skill, seed: int, tools: ToolBox | None = None) -> object:
     from ive.tools import DEFAULT_TOOLS, ActionTools
 
-    return ActionTools(world, world.workspace, seed=seed, tools=DEFAULT_TOOLS).execute(skill)
+    return ActionTools(world, world.workspace, seed=seed, tools=tools or DEFAULT_TOOLS).execute(skill)
 
 
 def sampled_empowerment(
@@ -188,13 +203,13 @@ def sampled_empowerment(
     seed: int = 0,
     oracles: Sequence[str] | None = None,
     world: GroundTruth | None = None,
-    execute: Execute = execute_with_tools,
+    execute: Execute | None = None,
 ) -> dict[str, Any]:
     """Empowerment by sampling: `states` visited states (uniform, seeded), `skills` skills from each (the
-    shared draw), the capacity of each state's empirical channel, averaged; under each oracle. With K
-    skills whose outcomes all differ a state scores log K; one where nothing moves, 0."""
+    shared draw over `scene_tools`), the capacity of each state's empirical channel, averaged; under each
+    oracle. With K skills whose outcomes all differ a state scores log K; one where nothing moves, 0.
+    `execute` runs a skill (default: `execute_with_tools` with the scene's tools)."""
     from ive.sim.oracle import oracles_for
-    from ive.tools import DEFAULT_TOOLS
 
     names = list(oracles or oracles_for(run.objects))
     visited = list(run.states())
@@ -205,9 +220,12 @@ def sampled_empowerment(
         for index in chosen:
             episode, _, poses = visited[index]
             world_now = restorer.restore(episode, poses)
+            tools = scene_tools(run, world_now.workspace)
+            if execute is None:
+                execute = functools.partial(execute_with_tools, tools=tools)
             start = _graphs(world_now, names)
             for _ in range(skills):
-                skill = DEFAULT_TOOLS.sample(world_now.objects, rng)
+                skill = tools.sample(world_now.objects, rng)
                 world_now = restorer.restore(episode, poses)
                 execute(world_now, skill, int(rng.integers(2**31)))
                 restorer.forget_layout()
@@ -227,7 +245,7 @@ def evaluate(
     empowerment_states: int = SAMPLED_STATES,
     empowerment_skills: int = SAMPLED_SKILLS,
     world: GroundTruth | None = None,
-    execute: Execute = execute_with_tools,
+    execute: Execute | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run in `out` under `oracles` (default all) and by sampled empowerment (0 states to skip
     it), and write the results into its metrics.json (``oracles``, ``empowerment_sampled``); returns them."""

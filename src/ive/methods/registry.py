@@ -298,7 +298,7 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     run = {k: options.pop(k) for k in _RUN_FIELDS if k in options}
     world_options = {k: options.pop(k) for k in _WORLD_FIELDS if k in options}
     world = WorldConfig(**world_options)
-    preset = _preset(world)
+    preset = preset_of(world)
     if "oracle" not in world_options and preset is not None and preset.oracle:
         world = replace(world, oracle=preset.oracle)
     agent = parse_method(method)
@@ -308,7 +308,7 @@ def config_for(method: str = "ive", **options: Any) -> ExploreConfig:
     return ExploreConfig(agent=with_preset_defaults(agent, world, options), world=world, **run)
 
 
-def _preset(world: WorldConfig) -> Preset | None:
+def preset_of(world: WorldConfig) -> Preset | None:
     """The tabletop preset `world` names, or None (another world, a random scene, a name ive does not know)."""
     if world.kind != "tabletop" or world.preset is None:
         return None
@@ -321,7 +321,7 @@ def with_preset_defaults(agent: AgentConfig, world: WorldConfig, given: Mapping[
     """`agent` with what the tabletop preset brings (`ive.sim.Preset`: its tools, its relation vocabulary) in
     the fields of its own it has and `given` does not set; ``--preset tangram`` brings the align tool so
     (`config_for` also takes the preset's evaluation oracle where none is given)."""
-    preset = _preset(world)
+    preset = preset_of(world)
     if preset is None:
         return agent
     brought = {"tools": preset.tools or None, "vocabulary": preset.vocabulary}
