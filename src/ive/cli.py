@@ -132,7 +132,10 @@ def explore(
     ] = None,
     tools: Annotated[
         str | None,
-        typer.Option(help="Action tools, comma-separated (default relation,grid,arrange; also rotate)."),
+        typer.Option(
+            help="Action tools, comma-separated (default: the preset's, e.g. align,grid,arrange for the tangram; "
+            "else relation,grid,arrange; also rotate)."
+        ),
     ] = None,
     no_memory: Annotated[
         bool, typer.Option("--no-memory", help="Ablation: no retrieval, no learned corrections.")

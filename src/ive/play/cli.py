@@ -88,7 +88,7 @@ def play(
         str | None,
         typer.Option(
             help="Novice and expert: the action tools offered, comma-separated (`ive list tools`; default: the "
-            "paper's relation,grid,arrange; the tangram's edge alignment is align)."
+            "preset's, align,grid,arrange for the tangram, else the paper's relation,grid,arrange)."
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seeds the scene layouts.")] = 0,
