@@ -69,9 +69,9 @@ class LoopAgent(AgentConfig):
             ``replace(model=SPEC)`` (`config_for`'s ``model=``, ``--model``) gives SPEC to every module left
             at its default; ``replace`` also takes the `ALIASES`.
         tools: the action tools the agent may use, by name (`ive.tools.known_tools`).
-        vocabulary: the agent's own relations (`ive.perception.VOCABULARIES`) that the perception describer
-            writes for an offline explorer: ``objects`` (directions, distance classes) or ``tangram`` (edge
-            contacts besides); a preset may name its own (`--preset tangram`: ``tangram``).
+        vocabulary: the agent's relations, by name (`ive list vocabularies`): ``objects`` (directions and
+            distance classes) or ``tangram`` (edge contacts and their kinds); an offline explorer reads them
+            all, a model their coarser form. Default: the preset's (``tangram`` for the tangram), else objects.
         max_skills: N, the most skills per proposal.
         lookahead: skills the offline symbolic explorer imagines ahead (at most N); 1 replans after
             every skill, which explored best (see `ive.agent.symbolic.SymbolicExplorer`).
