@@ -344,6 +344,16 @@ def test_the_experts_objectives_are_seeded_stacks_arrangements_and_regions():
     assert len(objectives_for(VIMA5[:2], 3)) == 4  # no tower or line-up of three with two objects
 
 
+def test_an_expert_without_a_stacking_tool_gets_no_stack_objectives():
+    from ive.methods.human import can_stack
+    from ive.tools import PAPER_TOOLS
+
+    assert can_stack(PAPER_TOOLS) and not can_stack(("align", "grid", "arrange"))  # the tangram's tools
+    kinds = [o.kind for o in objectives_for(VIMA5, 0, stacking=False)]
+    assert kinds == ["arrangement", "arrangement", "region", "region"]
+    assert objectives_for(VIMA5, 0) == objectives_for(VIMA5, 0, stacking=True)
+
+
 def test_objectives_are_judged_on_the_perceived_graph_and_cells():
     nodes = ("a", "b", "c")
     stack = Objective("stack", "a on b", (("a", STACKED_ON, "b"),))

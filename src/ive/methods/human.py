@@ -53,9 +53,10 @@ from ive.runs.config import AgentConfig, ConfigError, check_count, register_agen
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
 from ive.runs.store import RunStore
 from ive.scene.graph import NEAR, STACKED_ON, SceneGraph
-from ive.tools import PAPER_TOOLS, ActionTools, known_tools, tool_box
+from ive.tools import PAPER_TOOLS, ActionTools, OnTop, known_tools, tool_box
 from ive.tools.skills import CellParam, NumberParam, ObjectParam, ParsedSkills, Skill, ToolRegistry, ToolSpec
 from ive.world import (
+    DEFAULT_WORKSPACE,
     GRID_COLUMNS,
     GRID_ROWS,
     GroundTruth,
@@ -356,17 +357,18 @@ class Objective:
         return {"kind": self.kind, "text": self.text}
 
 
-def objectives_for(objects: Sequence[str], seed: int) -> tuple[Objective, ...]:
-    """The expert's objectives over `objects`, drawn from `seed`: two stacks (a pair, a tower of three),
-    two arrangements (a pair side by side, three in a chain, each Near the next) and two regions (a
-    row of the grid, a 2 x 2 block of cells). Fewer objects give fewer objectives."""
+def objectives_for(objects: Sequence[str], seed: int, stacking: bool = True) -> tuple[Objective, ...]:
+    """The expert's objectives over `objects`, drawn from `seed`: two stacks (a pair, a tower of three;
+    only with `stacking`, a tool box that stacks: `can_stack`), two arrangements (a pair side by side, three
+    in a chain, each Near the next) and two regions (a row of the grid, a 2 x 2 block of cells). Fewer
+    objects give fewer objectives."""
     names = list(objects)
     rng = np.random.default_rng([seed, 16])
     found: list[Objective] = []
-    if len(names) >= 2:
+    if len(names) >= 2 and stacking:
         a, b = _draw(rng, names, 2)
         found.append(Objective("stack", f"Stack the {a} on the {b}", ((a, STACKED_ON, b),)))
-    if len(names) >= 3:
+    if len(names) >= 3 and stacking:
         a, b, c = _draw(rng, names, 3)
         text = f"Build a tower of three: the {a} on the {b} on the {c}"
         found.append(Objective("stack", text, ((a, STACKED_ON, b), (b, STACKED_ON, c))))
@@ -388,6 +390,12 @@ def objectives_for(objects: Sequence[str], seed: int) -> tuple[Objective, ...]:
         block = tuple(f"{GRID_ROWS[i]}{j}" for i in (top, top + 1) for j in (left, left + 1))
         found.append(Objective("region", f"Put the {b} in one of the cells {', '.join(block)}", (), b, block))
     return tuple(found)
+
+
+def can_stack(tools: Sequence[str]) -> bool:
+    """Whether the action tools (by name) can put one object on another: the expert gets stack objectives
+    only then (the tangram's align, grid and arrange cannot)."""
+    return bool(tool_box(tools, DEFAULT_WORKSPACE).achieving(OnTop, "a", ("a", "b")))
 
 
 def _draw(rng: np.random.Generator, names: Sequence[str], count: int) -> list[str]:
@@ -714,7 +722,7 @@ class HumanSession:
             box = context.tools if context.tools is not None else tool_box(self.agent.tools, self.workspace)
             self.actions = ActionTools(self.world, self.workspace, seed=self.config.seed, tools=box)
             self.tools = box
-        objectives = objectives_for(self.world.objects, self.agent.objectives_seed)
+        objectives = objectives_for(self.world.objects, self.agent.objectives_seed, can_stack(self.agent.tools))
         self.objectives = objectives if self.agent.mode == "expert" else ()
         self.reached: set[int] = set()
         self.holding: set[int] = set()

@@ -62,6 +62,7 @@ from ive.methods.human import (
     HumanAgent,
     HumanState,
     Objective,
+    can_stack,
     hand_point,
     hand_tools,
     objective_statuses,
@@ -216,7 +217,7 @@ class PlayApp:
         registry = self._vocabulary(agent, mode)
         objectives: tuple[Objective, ...] = ()
         if isinstance(agent, HumanAgent) and mode == "expert":
-            objectives = objectives_for(objects, agent.objectives_seed)
+            objectives = objectives_for(objects, agent.objectives_seed, can_stack(agent.tools))
         views = {}
         if observation is not None:
             views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
@@ -310,7 +311,7 @@ class PlayApp:
         position = self.reader.position(index)
         if live is not None and (position is None or index == len(self.reader.positions) - 1):
             return [s.to_dict() for s in live.objectives]
-        objectives = objectives_for(self.info["objects"], self.human.objectives_seed)
+        objectives = objectives_for(self.info["objects"], self.human.objectives_seed, can_stack(self.human.tools))
         if position is None or position.cycle is None:
             return objective_statuses(objectives, {})
         return objective_statuses(objectives, self.reader.cycle_record(position.cycle))
