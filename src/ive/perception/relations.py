@@ -173,26 +173,16 @@ def perched_on(name: str, perception: Perception, names: Iterable[str]) -> str |
     """The piece a flat piece rests on where it lies only a little over it (so `support_of`'s footprint overlap
     does not see it): its top is `LIFTED` times the pieces' thickness (the lowest top of the set, which lies on
     the table) above the table, and a neighbour's surface around it is at least `STACK_MIN_LIFT` below it; the
-    highest such neighbour. None for a piece that lies flat on the table."""
+    highest such neighbour (`support_of`'s search without its overlap). None for a piece flat on the table."""
     seen = [perception.objects[n] for n in names if n in perception.objects and perception.objects[n].visible]
     piece = perception.objects.get(name)
     if piece is None or not piece.visible or len(seen) < 2:
         return None
     table = perception.workspace.table_z
     thickness = min(g.top_height for g in seen) - table
-    top = piece.top_height
-    if thickness <= 0 or top - table < LIFTED * thickness:
+    if thickness <= 0 or piece.top_height - table < LIFTED * thickness:
         return None
-    border = dilate(piece.mask, BORDER_PIXELS) & ~piece.mask
-    best: tuple[float, str] | None = None
-    for other in seen:
-        surface = perception.heights[border & other.mask] if other.name != name else np.empty(0)
-        if len(surface) < MIN_BORDER_PIXELS:
-            continue
-        height = float(np.median(surface))
-        if top >= height + STACK_MIN_LIFT and (best is None or height > best[0]):
-            best = (height, other.name)
-    return None if best is None else best[1]
+    return _highest_below(piece, piece.top_height, seen, perception, min_overlap=0.0)
 
 
 def _contact_kind(a: str, b: str, perception: Perception, outlines: dict[str, np.ndarray | None]) -> str | None:
@@ -366,19 +356,29 @@ def _split(relation: str) -> tuple[str, str]:
 
 def support_of(top: ObjectGeometry, candidates: Iterable[ObjectGeometry], perception: Perception) -> str | None:
     """The object `top` rests on as seen from above, or None (it stands on the table)."""
+    return _highest_below(top, float(np.median(top.points[:, 2])), candidates, perception, STACK_MIN_OVERLAP)
+
+
+def _highest_below(
+    top: ObjectGeometry, height: float, candidates: Iterable[ObjectGeometry], perception: Perception, min_overlap: float
+) -> str | None:
+    """Of the `candidates` whose footprints share at least `min_overlap` of the smaller one with `top`'s (0: any),
+    the one with the highest surface in the band around `top` (`BORDER_PIXELS` wide, `MIN_BORDER_PIXELS` of it
+    at least) that lies `STACK_MIN_LIFT` or more below `height`; None when there is none."""
     best: tuple[float, str] | None = None
     border = dilate(top.mask, BORDER_PIXELS) & ~top.mask
-    top_height = float(np.median(top.points[:, 2]))
     for below in candidates:
         if below.name == top.name:
             continue
-        shared = float((top.footprint & below.footprint).sum())
-        overlap = shared / max(1, min(top.footprint_count, below.footprint_count))
+        if min_overlap > 0:
+            shared = float((top.footprint & below.footprint).sum())
+            if shared / max(1, min(top.footprint_count, below.footprint_count)) < min_overlap:
+                continue
         surface = perception.heights[border & below.mask]
-        if overlap < STACK_MIN_OVERLAP or len(surface) < MIN_BORDER_PIXELS:
+        if len(surface) < MIN_BORDER_PIXELS:
             continue
         surface_height = float(np.median(surface))
-        if top_height >= surface_height + STACK_MIN_LIFT and (best is None or surface_height > best[0]):
+        if height >= surface_height + STACK_MIN_LIFT and (best is None or surface_height > best[0]):
             best = (surface_height, below.name)
     return None if best is None else best[1]
 
