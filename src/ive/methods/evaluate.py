@@ -216,18 +216,20 @@ def sampled_empowerment(
     rng = np.random.default_rng([seed, 20251])
     chosen = sorted(rng.choice(len(visited), size=min(states, len(visited)), replace=False))
     triples: dict[str, list[tuple[Any, str, SceneGraph]]] = {name: [] for name in names}
+    tools: ToolBox | None = None
+    run_skill: Execute = execute or execute_with_tools
     with StateRestorer(run, world) as restorer:
         for index in chosen:
             episode, _, poses = visited[index]
             world_now = restorer.restore(episode, poses)
-            tools = scene_tools(run, world_now.workspace)
-            if execute is None:
-                execute = functools.partial(execute_with_tools, tools=tools)
+            if tools is None:  # once, with the first world put back: the tool box needs its workspace
+                tools = scene_tools(run, world_now.workspace)
+                run_skill = execute or functools.partial(execute_with_tools, tools=tools)
             start = _graphs(world_now, names)
             for _ in range(skills):
                 skill = tools.sample(world_now.objects, rng)
                 world_now = restorer.restore(episode, poses)
-                execute(world_now, skill, int(rng.integers(2**31)))
+                run_skill(world_now, skill, int(rng.integers(2**31)))
                 restorer.forget_layout()
                 for name, graph in _graphs(world_now, names).items():
                     triples[name].append(((index, start[name]), str(skill), graph))
