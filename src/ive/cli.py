@@ -993,8 +993,7 @@ def list_command(
 ) -> None:
     """List what ive knows by name: the methods, tools, the agent's relation vocabularies, worlds, oracles, model
     backends, tabletop presets and shapes a command or config can name, where each came from (built in, or the
-    plugin that registered it)
-    and what it is, in one line.
+    plugin that registered it) and what it is, in one line.
 
     Plugins (IVE_PLUGINS, `ive.plugins` entry points) are loaded first, so what they add is listed too."""
     from rich.table import Table
