@@ -33,7 +33,7 @@ def test_the_tiny_protocol_writes_both_tables_with_every_baseline(protocol):
     report = (protocol / "downstream.md").read_text()
     for needle in ("chance (no learning)", "oracle replay (no learning)", "planner demos", "goal-free",
                    "Fisher", "World model on the neutral set", "World model on the structured set", "shuffled",
-                   "trained on A", "The goal sets", "Cost"):  # fmt: skip
+                   "trained on A", "Data scaling, world model", "The goal sets", "Cost"):  # fmt: skip
         assert needle in report, needle
     results = json.loads((protocol / "results.json").read_text())
     keys = set(results["jobs"])
@@ -168,3 +168,18 @@ def test_bad_input_is_a_plain_error_with_exit_code_2(tmp_path):
     assert "learners must be" in error("downstream", "run", "--tiny", "--learners", "act", "--out", str(tmp_path / "q"))
     assert "no run to learn from" in error("downstream", "run", "--methods", "", "--out", str(tmp_path / "p"))
     assert not any((tmp_path / name).exists() for name in "xpq")  # nothing written for bad input
+
+
+def test_the_world_model_scaling_table_gives_each_budget_its_count_of_models():
+    from ive.downstream.report import wm_scaling, wm_scaling_table
+
+    def row(budget, seed, train_seed, skill):
+        tests = {"neutral": {"horizons": {"1": {"skill": skill}}}}
+        return {"method": "ive", "seed": seed, "train_seed": train_seed, "budget": budget, "moved": budget,
+                "tests": tests}  # fmt: skip
+
+    rows = [row(50, s, 0, 0.2 + 0.1 * s) for s in range(3)] + [row(400, s, t, 0.5) for s in range(3) for t in range(2)]
+    curves = wm_scaling(rows, ["ive"], ["neutral"])
+    table = wm_scaling_table(curves, ["neutral"])
+    assert [r[:3] for r in table.rows] == [["ive", "50", "3"], ["ive", "400", "6"]]
+    assert table.rows[0][4].startswith("0.300 ± 0.100") and table.rows[1][4].startswith("0.500")

@@ -439,13 +439,30 @@ def wm_scaling(rows: Sequence[Mapping[str, Any]], methods: Sequence[str], sets: 
         points = []
         for budget in sorted({r["budget"] for r in _select(rows, method=method)}):
             chosen = _select(rows, method=method, budget=budget)
-            point: dict[str, Any] = {"budget": budget, "moved": mean_sd([r["moved"] for r in chosen])[0]}
+            point: dict[str, Any] = {
+                "budget": budget, "n": len(chosen), "moved": mean_sd([r["moved"] for r in chosen])[0],
+            }  # fmt: skip
             for name in sets:
                 point[name] = mean_sd([wm_metric(r["tests"].get(name, {}), 1, "skill") for r in chosen])[:2]
             points.append(point)
         if len(points) > 1:
             curves[method] = points
     return curves
+
+
+def wm_scaling_table(curves: Mapping[str, Any], sets: Sequence[str]) -> Table:
+    table = Table(
+        "Data scaling, world model (1-step token skill)",
+        "Token skill (1 - MSE/MSE_copy) at equal executed-transition budgets, mean ± sd over the models trained "
+        "(n: explorer seeds x training seeds at that budget); 'moved' is the mean number of those transitions in "
+        "which the robot held an object.",
+        ["method", "budget", "n", "moved", *sets],
+    )
+    for method, points in curves.items():
+        for p in points:
+            cells = [method, str(p["budget"]), str(p["n"]), fmt(p["moved"], 0)]
+            table.rows.append(cells + [fmt(p[name][0], 3, p[name][1]) for name in sets])
+    return table
 
 
 # --- cost --------------------------------------------------------------------------------------------------------
@@ -555,6 +572,7 @@ def write_protocol_report(
         tables.append(wm_matrix(rows_wm, methods, budget, key="pred_token_mse"))
         curves_wm = wm_scaling(rows_wm, [m for m in methods if m in config.scaling_methods], ["neutral", "structured"])
         if curves_wm:
+            tables.append(wm_scaling_table(curves_wm, ["neutral", "structured"]))
             path = scaling_figure(
                 curves_wm, "World-model token skill (1 step) against the data budget", out / "scaling_wm.png",
                 [("neutral", "token skill (neutral)"), ("structured", "token skill (structured)")],
