@@ -33,6 +33,7 @@ from ive.methods.human import (
     attach_channel,
     detach_channel,
     ended,
+    expert_objectives,
     hand_point,
     hand_target,
     hand_tools,
@@ -354,6 +355,23 @@ def test_an_expert_without_a_stacking_tool_gets_no_stack_objectives():
     assert objectives_for(VIMA5, 0) == objectives_for(VIMA5, 0, stacking=True)
 
 
+def test_on_the_tangram_an_experts_arrangements_ask_for_edge_contacts():
+    from ive.perception import EDGE_CONTACT, TANGRAM_MODEL_RELATIONS
+    from ive.runs.config import WorldConfig
+
+    pieces = ("red large triangle", "blue square", "green medium triangle")
+    human = HumanAgent(mode="expert", tools=("align", "grid", "arrange"))
+    objectives = expert_objectives(pieces, human, WorldConfig(preset="tangram"))
+    arrangements = [o for o in objectives if o.kind == "arrangement"]
+    assert [r[1] for o in arrangements for r in o.relations] == [EDGE_CONTACT] * 3
+    assert "against" in arrangements[0].text and NEAR not in arrangements[0].text
+    (a, _, b) = arrangements[0].relations[0]
+    touching = SceneGraph(pieces, [(b, EDGE_CONTACT, a)], relations=TANGRAM_MODEL_RELATIONS)
+    assert arrangements[0].holds(touching, {})  # a contact has no direction
+    vima5 = expert_objectives(VIMA5, HumanAgent(mode="expert"), WorldConfig(preset="vima5"))
+    assert vima5 == objectives_for(VIMA5, 0)  # the paper's scene: Near, as before
+
+
 def test_objectives_are_judged_on_the_perceived_graph_and_cells():
     nodes = ("a", "b", "c")
     stack = Objective("stack", "a on b", (("a", STACKED_ON, "b"),))
@@ -643,7 +661,13 @@ def test_a_tangram_session_offers_the_alignment_tool_and_runs_a_typed_align(tmp_
         assert "align" in json.dumps(info) and "red large triangle" in info["objects"]
         reply = session.channel.submit("align(green medium triangle, yellow small triangle)")
         assert reply.accepted, reply.errors
+        observation = session.channel.state().observation
+        assert session.channel.submit("align(cyan parallelogram, purple square)").accepted
         client.app.state.play.close()
     steps, *_ = stored(out)
-    assert steps[-1].skill == "align(green medium triangle, yellow small triangle)"
-    assert steps[-1].outcome["picked"] == "green medium triangle"  # executed (flush or not is the tool's benchmark)
+    assert steps[-2].skill == "align(green medium triangle, yellow small triangle)"
+    assert steps[-2].outcome["picked"] == "green medium triangle"  # executed (flush or not is the tool's benchmark)
+    # the person sees the tangram's relations, as its agent does: no Near (the paper's describer saw one here)
+    tangram = PerceptionDescriber(info["objects"], DEFAULT_WORKSPACE, vocabulary="tangram").describe(observation)
+    assert steps[-2].agent_graph == tangram.to_text() and NEAR not in steps[-2].agent_graph
+    assert "<cyan parallelogram, Edge Contact, purple square>" in steps[-1].agent_graph

@@ -48,8 +48,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ive.agent.symbolic import PerceptionDescriber
-from ive.perception import perceive
-from ive.runs.config import AgentConfig, ConfigError, check_count, register_agent_config
+from ive.perception import VOCABULARIES, perceive
+from ive.runs.config import AgentConfig, ConfigError, WorldConfig, check_count, register_agent_config
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
 from ive.runs.store import RunStore
 from ive.scene.graph import NEAR, STACKED_ON, SceneGraph
@@ -349,7 +349,7 @@ class Objective:
             edge = graph.relation_between(subject, other)
             if edge is None or edge.relation != relation:
                 return False
-            if relation != NEAR and edge.subject != subject:
+            if relation == STACKED_ON and edge.subject != subject:
                 return False
         return self.obj is None or cells.get(self.obj) in self.cells
 
@@ -357,11 +357,13 @@ class Objective:
         return {"kind": self.kind, "text": self.text}
 
 
-def objectives_for(objects: Sequence[str], seed: int, stacking: bool = True) -> tuple[Objective, ...]:
+def objectives_for(
+    objects: Sequence[str], seed: int, stacking: bool = True, beside: str = NEAR
+) -> tuple[Objective, ...]:
     """The expert's objectives over `objects`, drawn from `seed`: two stacks (a pair, a tower of three;
     only with `stacking`, a tool box that stacks: `can_stack`), two arrangements (a pair side by side, three
-    in a chain, each Near the next) and two regions (a row of the grid, a 2 x 2 block of cells). Fewer
-    objects give fewer objectives."""
+    in a chain, each `beside` the next: Near, or the tangram's Edge Contact) and two regions (a row of the
+    grid, a 2 x 2 block of cells). Fewer objects give fewer objectives."""
     names = list(objects)
     rng = np.random.default_rng([seed, 16])
     found: list[Objective] = []
@@ -374,11 +376,16 @@ def objectives_for(objects: Sequence[str], seed: int, stacking: bool = True) -> 
         found.append(Objective("stack", text, ((a, STACKED_ON, b), (b, STACKED_ON, c))))
     if len(names) >= 2:
         a, b = _draw(rng, names, 2)
-        found.append(Objective("arrangement", f"Put the {a} next to the {b} (Near, not stacked)", ((a, NEAR, b),)))
+        text = f"Put the {a} next to the {b} (Near, not stacked)"
+        if beside != NEAR:
+            text = f"Put the {a} against the {b} ({beside}, not stacked)"
+        found.append(Objective("arrangement", text, ((a, beside, b),)))
     if len(names) >= 3:
         a, b, c = _draw(rng, names, 3)
         text = f"Line up the {a}, the {b} and the {c}, each Near the next"
-        found.append(Objective("arrangement", text, ((a, NEAR, b), (b, NEAR, c))))
+        if beside != NEAR:
+            text = f"Line up the {a}, the {b} and the {c}, each in {beside} with the next"
+        found.append(Objective("arrangement", text, ((a, beside, b), (b, beside, c))))
     if names:
         (a,) = _draw(rng, names, 1)
         row = GRID_ROWS[int(rng.integers(len(GRID_ROWS)))]
@@ -390,6 +397,23 @@ def objectives_for(objects: Sequence[str], seed: int, stacking: bool = True) -> 
         block = tuple(f"{GRID_ROWS[i]}{j}" for i in (top, top + 1) for j in (left, left + 1))
         found.append(Objective("region", f"Put the {b} in one of the cells {', '.join(block)}", (), b, block))
     return tuple(found)
+
+
+def scene_vocabulary(world: WorldConfig) -> str:
+    """The agent's relation vocabulary on `world` (`ive.perception.VOCABULARIES`): its preset's (the tangram's
+    edge contacts), else ``objects``."""
+    from ive.methods.registry import preset_of
+
+    preset = preset_of(world)
+    return (preset.vocabulary if preset is not None else None) or "objects"
+
+
+def expert_objectives(objects: Sequence[str], agent: HumanAgent, world: WorldConfig) -> tuple[Objective, ...]:
+    """The expert's objectives of a session: stacks only with a stacking tool, arrangements in the relation
+    the scene's vocabulary has for objects side by side (Near; the tangram's Edge Contact)."""
+    relations = VOCABULARIES[scene_vocabulary(world)].model_relations.names
+    beside = next(r for r in relations if r != STACKED_ON)
+    return objectives_for(objects, agent.objectives_seed, can_stack(agent.tools), beside)
 
 
 def can_stack(tools: Sequence[str]) -> bool:
@@ -712,7 +736,9 @@ class HumanSession:
         self.world: GroundTruth = context.world
         self.recorder = context.recorder
         self.workspace = self.world.workspace
-        self.describer = PerceptionDescriber(self.world.objects, self.workspace)
+        self.describer = PerceptionDescriber(
+            self.world.objects, self.workspace, vocabulary=scene_vocabulary(self.config.world)
+        )
         self.actions: ActionTools | None = None
         if self.agent.mode == "hand":
             if not callable(getattr(self.world, "hand_place", None)):
@@ -722,7 +748,7 @@ class HumanSession:
             box = context.tools if context.tools is not None else tool_box(self.agent.tools, self.workspace)
             self.actions = ActionTools(self.world, self.workspace, seed=self.config.seed, tools=box)
             self.tools = box
-        objectives = objectives_for(self.world.objects, self.agent.objectives_seed, can_stack(self.agent.tools))
+        objectives = expert_objectives(self.world.objects, self.agent, self.config.world)
         self.objectives = objectives if self.agent.mode == "expert" else ()
         self.reached: set[int] = set()
         self.holding: set[int] = set()

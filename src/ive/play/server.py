@@ -62,11 +62,10 @@ from ive.methods.human import (
     HumanAgent,
     HumanState,
     Objective,
-    can_stack,
+    expert_objectives,
     hand_point,
     hand_tools,
     objective_statuses,
-    objectives_for,
 )
 from ive.tools import PAPER_TOOLS, CellParam, ChoiceParam, NumberParam, ObjectParam, tool_box
 from ive.tools.skills import ToolRegistry
@@ -217,7 +216,7 @@ class PlayApp:
         registry = self._vocabulary(agent, mode)
         objectives: tuple[Objective, ...] = ()
         if isinstance(agent, HumanAgent) and mode == "expert":
-            objectives = objectives_for(objects, agent.objectives_seed, can_stack(agent.tools))
+            objectives = expert_objectives(objects, agent, config.world)
         views = {}
         if observation is not None:
             views = {name: grid_geometry(view, self.workspace) for name, view in observation.views.items()}
@@ -311,7 +310,7 @@ class PlayApp:
         position = self.reader.position(index)
         if live is not None and (position is None or index == len(self.reader.positions) - 1):
             return [s.to_dict() for s in live.objectives]
-        objectives = objectives_for(self.info["objects"], self.human.objectives_seed, can_stack(self.human.tools))
+        objectives = expert_objectives(self.info["objects"], self.human, self.reader.config.world)
         if position is None or position.cycle is None:
             return objective_statuses(objectives, {})
         return objective_statuses(objectives, self.reader.cycle_record(position.cycle))
