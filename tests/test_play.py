@@ -671,3 +671,18 @@ def test_a_tangram_session_offers_the_alignment_tool_and_runs_a_typed_align(tmp_
     tangram = PerceptionDescriber(info["objects"], DEFAULT_WORKSPACE, vocabulary="tangram").describe(observation)
     assert steps[-2].agent_graph == tangram.to_text() and NEAR not in steps[-2].agent_graph
     assert "<cyan parallelogram, Edge Contact, purple square>" in steps[-1].agent_graph
+
+
+def test_a_tangram_session_with_an_edge_contact_resumes(tmp_path: Path):
+    out = tmp_path / "tangram"
+    tools = ("relation", "grid", "arrange", "align")
+    with start(out, preset="tangram", tools=tools, shown="demo") as session:
+        assert session.channel.submit("align(cyan parallelogram, purple square)").accepted
+    (step,) = stored(out)[0]
+    assert "Edge Contact" in step.agent_graph
+    resumed = PlaySession.resume(out)
+    resumed.wait_ready()
+    with resumed:
+        assert resumed.channel.state().steps_done == 1
+        assert resumed.channel.submit("arrange(cyan parallelogram)").accepted
+    assert [s.step for s in stored(out)[0]] == [0, 1]

@@ -48,6 +48,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from ive.agent.symbolic import PerceptionDescriber
+from ive.methods.registry import preset_of
 from ive.perception import VOCABULARIES, perceive
 from ive.runs.config import AgentConfig, ConfigError, WorldConfig, check_count, register_agent_config
 from ive.runs.recorder import OnProgress, episode_seed, pick_place_key, put_world_back, robot_record
@@ -402,8 +403,6 @@ def objectives_for(
 def scene_vocabulary(world: WorldConfig) -> str:
     """The agent's relation vocabulary on `world` (`ive.perception.VOCABULARIES`): its preset's (the tangram's
     edge contacts), else ``objects``."""
-    from ive.methods.registry import preset_of
-
     preset = preset_of(world)
     return (preset.vocabulary if preset is not None else None) or "objects"
 
@@ -786,7 +785,8 @@ class HumanSession:
         if done and done % self.config.episode_length:
             episode = (done - 1) // self.config.episode_length
             put_world_back(self.world, self.config.seed, episode, steps[-1].poses)
-            self.graph = SceneGraph.parse(steps[-1].agent_graph, objects=self.objects)
+            relations = self.describer.vocabulary.model_relations  # what the describer writes (the tangram's too)
+            self.graph = SceneGraph.parse(steps[-1].agent_graph, objects=self.objects, relations=relations)
         if self.store.get_meta(ENDED_META) is not None:
             self.store.set_meta(ENDED_META, None)  # playing on: the run is open again
 
